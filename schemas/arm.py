@@ -1,0 +1,100 @@
+"""Arm targets, state and the enable / e-stop command (poses after Foxglove's Pose)."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import msgspec
+
+from schemas.base import Message, register
+
+
+class Vector3(msgspec.Struct, frozen=True):
+    x: float
+    y: float
+    z: float
+
+
+class Quaternion(msgspec.Struct, frozen=True):
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class Pose(msgspec.Struct, frozen=True):
+    """Position in mm and orientation as a unit quaternion, in the frame the message names."""
+
+    position: Vector3
+    orientation: Quaternion
+
+    def validate(self) -> None:
+        p, q = self.position, self.orientation
+        vals = (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError("pose has a non-finite value")
+        n = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+        if abs(n - 1.0) > 1e-3:
+            raise ValueError(f"pose orientation is not a unit quaternion (norm {n:.6f})")
+
+
+@register
+class ArmTarget(Message, frozen=True, kw_only=True):
+    """A requested TCP pose in the robot base frame (``header.frame_id``)."""
+
+    SCHEMA = "ArmTarget"
+    tcp: Pose
+    source_seq: int = -1
+
+    def validate(self) -> None:
+        self.tcp.validate()
+
+
+ArmMode = Literal["disconnected", "disabled", "idle", "tracking", "holding", "stopped", "estop", "fault"]
+
+
+@register
+class ArmState(Message, frozen=True, kw_only=True):
+    """What the arm is doing; ``limit`` names the safety rule holding it, if any."""
+
+    SCHEMA = "ArmState"
+    mode: ArmMode
+    tcp: Pose
+    target: Pose | None = None
+    camera: Pose | None = None
+    enabled: bool = False
+    connected: bool = False
+    limit: str = ""
+    distance_mm: float | None = None
+    error_deg: float | None = None
+    rejected: int = 0
+
+    def validate(self) -> None:
+        self.tcp.validate()
+        if self.target is not None:
+            self.target.validate()
+        if self.camera is not None:
+            self.camera.validate()
+
+
+@register
+class ArmEnable(Message, frozen=True, kw_only=True):
+    """Operator command: enable/disable motion; ``estop`` stops at once and latches until re-enabled."""
+
+    SCHEMA = "ArmEnable"
+    enable: bool
+    estop: bool = False
+    operator: str = ""
+
+
+@register
+class Health(Message, frozen=True, kw_only=True):
+    """A service's periodic report: state, counters (received, published, dropped, rejected...)."""
+
+    SCHEMA = "Health"
+    service: str
+    state: Literal["starting", "running", "degraded", "stopping"] = "running"
+    counters: dict[str, int] = msgspec.field(default_factory=dict)
+    rates_hz: dict[str, float] = msgspec.field(default_factory=dict)
+    detail: str = ""

@@ -1,0 +1,145 @@
+"""The common header and the versioned MessagePack codec every irisnav message uses.
+
+Every message type is a ``msgspec.Struct`` registered here with a schema name and a major
+version; on the wire it is MessagePack with the Zenoh encoding
+``application/msgpack;irisnav.<Type>/<major>``. Adding a field with a default is a minor change
+(old bytes still decode); anything else bumps the major.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, ClassVar, TypeVar
+
+import msgspec
+
+ENCODING_PREFIX = "application/msgpack;irisnav."
+
+
+class DecodeError(ValueError):
+    """A message could not be decoded; ``reason`` is a short, countable label."""
+
+    reason = "malformed"
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+
+
+class WrongType(DecodeError):
+    reason = "wrong_type"
+
+
+class UnknownVersion(DecodeError):
+    reason = "unknown_version"
+
+
+class Malformed(DecodeError):
+    reason = "malformed"
+
+
+class StageStamp(msgspec.Struct, frozen=True):
+    """When one stage received (``in_ns``) and published (``out_ns``) this frame's data."""
+
+    stage: str
+    in_ns: int
+    out_ns: int
+
+
+class Header(msgspec.Struct, frozen=True):
+    """Carried by every message: frame number from capture, capture time, frame, timing trace."""
+
+    seq: int
+    stamp_ns: int
+    frame_id: str = "camera"
+    trace: tuple[StageStamp, ...] = ()
+
+    def traced(self, stage: str, in_ns: int, out_ns: int | None = None) -> Header:
+        """A copy with one more stage stamp appended (``out_ns`` defaults to now)."""
+        out = time.time_ns() if out_ns is None else out_ns
+        return msgspec.structs.replace(self, trace=(*self.trace, StageStamp(stage, in_ns, out)))
+
+
+class Message(msgspec.Struct, frozen=True, kw_only=True):
+    """Base of all wire types: a header plus the class-level schema identity."""
+
+    SCHEMA: ClassVar[str] = ""
+    MAJOR: ClassVar[int] = 1
+    header: Header
+
+
+M = TypeVar("M", bound=Message)
+
+_REGISTRY: dict[str, type[Message]] = {}
+_DECODERS: dict[type[Message], msgspec.msgpack.Decoder[Any]] = {}
+_ENCODER = msgspec.msgpack.Encoder()
+
+
+def register(cls: type[M]) -> type[M]:
+    """Class decorator: make ``cls`` encodable/decodable under ``cls.SCHEMA``/``cls.MAJOR``."""
+    if not cls.SCHEMA:
+        raise TypeError(f"{cls.__name__} has no SCHEMA name")
+    if cls.SCHEMA in _REGISTRY and _REGISTRY[cls.SCHEMA] is not cls:
+        raise TypeError(f"schema {cls.SCHEMA} registered twice")
+    _REGISTRY[cls.SCHEMA] = cls
+    _DECODERS[cls] = msgspec.msgpack.Decoder(cls)
+    return cls
+
+
+def registered() -> dict[str, type[Message]]:
+    return dict(_REGISTRY)
+
+
+def encoding_of(cls: type[Message]) -> str:
+    return f"{ENCODING_PREFIX}{cls.SCHEMA}/{cls.MAJOR}"
+
+
+def encode(msg: Message) -> tuple[bytes, str]:
+    """Encode a registered message; returns (payload, zenoh encoding string)."""
+    cls = type(msg)
+    if cls not in _DECODERS:
+        raise TypeError(f"{cls.__name__} is not a registered irisnav message")
+    return _ENCODER.encode(msg), encoding_of(cls)
+
+
+def parse_encoding(encoding: str) -> tuple[str, int]:
+    """``application/msgpack;irisnav.Type/3`` -> ("Type", 3); DecodeError if not irisnav."""
+    if not encoding.startswith(ENCODING_PREFIX):
+        raise WrongType(f"encoding {encoding!r} is not an irisnav message encoding")
+    rest = encoding[len(ENCODING_PREFIX):]
+    name, sep, major = rest.partition("/")
+    if not sep or not major.isdigit():
+        raise WrongType(f"encoding {encoding!r} has no <Type>/<major> schema")
+    return name, int(major)
+
+
+def decode_any(payload: bytes, encoding: str) -> Message:
+    """Decode a message of any registered type, chosen by its encoding."""
+    name, major = parse_encoding(encoding)
+    cls = _REGISTRY.get(name)
+    if cls is None:
+        raise WrongType(f"unknown message type {name!r} (encoding {encoding!r})")
+    return _decode_checked(cls, major, payload)
+
+
+def decode(cls: type[M], payload: bytes, encoding: str) -> M:
+    """Decode ``payload`` as ``cls``; rejects another type, an unknown major, malformed bytes."""
+    name, major = parse_encoding(encoding)
+    if name != cls.SCHEMA:
+        raise WrongType(f"expected {cls.SCHEMA}, got {name}")
+    return _decode_checked(cls, major, payload)
+
+
+def _decode_checked(cls: type[M], major: int, payload: bytes) -> M:
+    if major != cls.MAJOR:
+        raise UnknownVersion(f"{cls.SCHEMA} major version {major} is not supported (this build reads {cls.MAJOR})")
+    try:
+        msg: M = _DECODERS[cls].decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise Malformed(f"malformed {cls.SCHEMA}/{major}: {exc}") from exc
+    check = getattr(msg, "validate", None)
+    if check is not None:
+        try:
+            check()
+        except ValueError as exc:
+            raise Malformed(f"invalid {cls.SCHEMA}/{major}: {exc}") from exc
+    return msg

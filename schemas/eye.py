@@ -1,0 +1,49 @@
+"""The eye pose: 3D iris centre and gaze normal in the camera frame (OpenCV axes, mm)."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from schemas.base import Message, register
+from schemas.vision import EllipseMsg
+
+Vec3 = tuple[float, float, float]
+
+
+def check_unit(name: str, v: Vec3) -> None:
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{name} has a non-finite value")
+    n = math.sqrt(sum(x * x for x in v))
+    if abs(n - 1.0) > 1e-3:
+        raise ValueError(f"{name} is not a unit vector (norm {n:.6f})")
+
+
+@register
+class EyePose(Message, frozen=True, kw_only=True):
+    """``normal`` points out of the eye through the pupil: facing the camera is ~(0, 0, -1)."""
+
+    SCHEMA = "EyePose"
+    tracked: bool
+    center_mm: Vec3 | None = None
+    normal: Vec3 | None = None
+    eyeball_center_mm: Vec3 | None = None
+    confidence: float = 0.0
+    iris: EllipseMsg | None = None
+    sclera_center_px: tuple[float, float] | None = None
+    method: Literal["exact", "paper"] = "exact"
+    ambiguity: Literal["sclera", "continuity", "none"] = "none"
+    skipped: int = 0
+
+    def validate(self) -> None:
+        if self.tracked and (self.center_mm is None or self.normal is None):
+            raise ValueError("tracked eye pose needs center_mm and normal")
+        if self.center_mm is not None:
+            if not all(math.isfinite(x) for x in self.center_mm):
+                raise ValueError("center_mm has a non-finite value")
+            if self.center_mm[2] <= 0:
+                raise ValueError(f"center_mm z={self.center_mm[2]} is not in front of the camera")
+        if self.normal is not None:
+            check_unit("normal", self.normal)
+        if not (math.isfinite(self.confidence) and 0.0 <= self.confidence <= 1.0):
+            raise ValueError(f"confidence {self.confidence} is outside [0, 1]")
