@@ -21,7 +21,8 @@ class RawImage(Message, frozen=True, kw_only=True):
     height: int
     encoding: PixelEncoding
     step: int
-    data: bytes
+    #: decoded as a zero-copy view of the received payload (a 1080p frame is 6 MB)
+    data: memoryview
 
     def validate(self) -> None:
         if self.width <= 0 or self.height <= 0:

@@ -1,0 +1,3 @@
+from irisnav.cli import main
+
+raise SystemExit(main())

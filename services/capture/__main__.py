@@ -1,0 +1,121 @@
+"""capture: publish frames and camera calibration from a camera, a video, an image folder or the
+synthetic eye. ``python -m services.capture --help``"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from schemas import CameraCalibration, EyePose, IrisFit, Regions
+from services.capture.config import CaptureConfig
+from services.capture.node import CaptureNode
+from services.capture.sources import Source, open_source
+from services.common.bus import add_bus_args, decode_for_topic
+from services.common.calibration import CalibrationError, parse_calibration
+from services.common.errors import BadInput
+from services.common.run import Service, add_service_args, open_service, publish_traced, service_main
+from services.common.settings import load_settings
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m services.capture", description=__doc__)
+    p.add_argument("--source", help="video:PATH | images:DIR | camera:INDEX|URL | synthetic:SCENE")
+    p.add_argument("--calibration", help="camera calibration: ROS camera_info YAML or OpenCV YAML/JSON")
+    p.add_argument("--rate", type=float, help="frames/s (default: the source's own; 0: as fast as possible)")
+    p.add_argument("--ack", help="lockstep: wait for this topic (e.g. eye) to echo each frame's seq")
+    p.add_argument("--ack-timeout", dest="ack_timeout_s", type=float, help="seconds to wait for an ack")
+    p.add_argument("--frames", type=int, help="stop after this many frames (0: all)")
+    p.add_argument("--loop", action="store_true", default=None, help="replay the source forever")
+    p.add_argument("--transport", choices=["raw", "jpeg"], help="frame encoding on the wire")
+    p.add_argument("--jpeg-quality", dest="jpeg_quality", type=int)
+    p.add_argument("--wait-match", dest="wait_match_s", type=float,
+                   help="seconds to wait for a subscriber before the first frame")
+    add_service_args(p)
+    add_bus_args(p)
+    return p
+
+
+def load_calibration(path: str) -> CameraCalibration:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise BadInput(f"calibration file {p} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BadInput(f"calibration file {p} cannot be read: {exc}") from None
+    try:
+        return parse_calibration(text)
+    except CalibrationError as exc:
+        raise BadInput(f"calibration file {p}: {exc}") from None
+
+
+def _wait_ack(svc: Service, seq: int, timeout_s: float) -> bool:
+    """Wait until the ack topic carries ``seq`` (or a later frame)."""
+    deadline = time.monotonic() + timeout_s
+    while not svc.stop.is_set():
+        item = svc.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+        if item is None:
+            return False
+        try:
+            msg = decode_for_topic(item)
+        except ValueError:
+            svc.counters["rejected.ack"] += 1
+            continue
+        if isinstance(msg, EyePose | IrisFit | Regions) and msg.header.seq >= seq:
+            return True
+    return False
+
+
+def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) -> None:
+    rate = cfg.rate if cfg.rate is not None else (source.fps or 0.0)
+    period = 1.0 / rate if rate > 0 else 0.0
+    if cfg.ack:
+        svc.subscribe(cfg.ack, "queue")
+    if not svc.publisher.wait_matching("image", cfg.wait_match_s, svc.stop):
+        svc.log.warning("no subscriber for frames after %.1f s; publishing anyway", cfg.wait_match_s)
+    svc.log.info("streaming %s at %s", source.name, f"{rate:g} frames/s" if period else "full speed")
+    next_t = time.monotonic()
+    while not svc.stop.is_set() and not (cfg.frames and node.seq >= cfg.frames):
+        frame = source.read()
+        if frame is None:
+            if cfg.loop and source.rewind():
+                continue
+            break
+        stamp = time.time_ns()
+        publish_traced(svc, "capture", node.frame(frame, stamp), stamp)
+        if cfg.ack and not _wait_ack(svc, node.seq - 1, cfg.ack_timeout_s):
+            svc.counters["ack_timeout"] += 1
+            svc.log.warning("no ack for frame %d within %.1f s", node.seq - 1, cfg.ack_timeout_s)
+        if period:
+            next_t = max(next_t + period, time.monotonic() - period)
+            svc.stop.wait(max(0.0, next_t - time.monotonic()))
+        svc.maybe_report_health(node.counters)
+    svc.log.info("done after %d frames", node.seq)
+    svc.maybe_report_health(node.counters, force=True)
+
+
+def body(args: argparse.Namespace) -> int:
+    overrides = {k: getattr(args, k) for k in ("source", "calibration", "rate", "ack", "ack_timeout_s", "frames",
+                                                "loop", "transport", "jpeg_quality", "wait_match_s")}
+    cfg = load_settings(CaptureConfig, args.config, overrides, section="capture")
+    source = open_source(cfg.source)
+    calibration = load_calibration(cfg.calibration) if cfg.calibration else source.calibration
+    try:
+        node = CaptureNode(cfg, calibration)
+        with open_service("capture", args) as svc:
+            if calibration is None:
+                svc.log.warning("no calibration for %s: pose cannot be estimated downstream", source.name)
+            stream(svc, cfg, source, node)
+    finally:
+        source.close()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return service_main("capture", body, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

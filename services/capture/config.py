@@ -1,0 +1,39 @@
+"""Capture settings (defaults < TOML ``[capture]`` < flags)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import msgspec
+
+
+class CaptureConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    source: str = "synthetic:paper1080"
+    calibration: str | None = None
+    #: frames per second; None = the source's own rate; 0 = as fast as possible
+    rate: float | None = None
+    #: lockstep: publish the next frame only when this topic echoes the last seq ("" = off)
+    ack: str = ""
+    ack_timeout_s: float = 2.0
+    frames: int = 0
+    loop: bool = False
+    transport: Literal["raw", "jpeg"] = "raw"
+    jpeg_quality: int = 90
+    camera_info_every: int = 30
+    wait_match_s: float = 10.0
+    frame_id: str = "camera"
+
+    def validate(self) -> None:
+        if ":" not in self.source:
+            raise ValueError(f"source {self.source!r} must be video:PATH, images:DIR, camera:INDEX|URL "
+                             "or synthetic:SCENE")
+        if self.rate is not None and self.rate < 0:
+            raise ValueError(f"rate {self.rate} must be >= 0")
+        if self.frames < 0:
+            raise ValueError(f"frames {self.frames} must be >= 0")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality {self.jpeg_quality} must be in 1..100")
+        if self.camera_info_every < 1:
+            raise ValueError(f"camera_info_every {self.camera_info_every} must be >= 1")
+        if self.ack_timeout_s <= 0:
+            raise ValueError(f"ack_timeout_s {self.ack_timeout_s} must be > 0")

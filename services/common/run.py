@@ -1,0 +1,169 @@
+"""Service lifecycle: logging, signals, the zenoh session, a liveliness token, health reports,
+and the generic receive -> node.handle -> publish loop every stage uses."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import msgspec
+import zenoh
+
+from schemas import DecodeError, Header, Health, Message, encode
+from services.common.bus import Inbox, Publisher, config_from_args, decode_for_topic, keys_from_args, subscribe
+from services.common.errors import BadInput
+from services.common.topics import Keys
+
+Outputs = list[tuple[str, Message]]
+
+
+class Node(Protocol):
+    counters: collections.Counter[str]
+
+    def handle(self, topic: str, msg: Message, now_ns: int) -> Outputs: ...
+
+
+def setup_logging(service: str, verbose: bool = False) -> logging.Logger:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format=f"%(asctime)s %(levelname)s {service} %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    return logging.getLogger(f"irisnav.{service}")
+
+
+def add_service_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--name", default=None, help="service name for liveliness and health (default: the stage)")
+    parser.add_argument("--config", default=None, metavar="FILE.toml", help="settings file (TOML)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--health-period", type=float, default=1.0, help="seconds between health reports")
+
+
+@dataclass
+class Service:
+    """An open service: session, keys, publisher, inbox, stop flag and counters."""
+
+    name: str
+    session: zenoh.Session
+    keys: Keys
+    publisher: Publisher
+    inbox: Inbox
+    stop: threading.Event
+    log: logging.Logger
+    counters: collections.Counter[str] = field(default_factory=collections.Counter)
+    health_period_s: float = 1.0
+    _last_health: float = 0.0
+    _subs: list[zenoh.Subscriber] = field(default_factory=list)
+
+    def subscribe(self, topic: str, policy: Literal["latest", "queue"] = "latest", maxlen: int = 64) -> None:
+        self._subs.append(subscribe(self.session, self.keys, self.inbox, topic, policy, maxlen))
+
+    def all_counters(self, *extra: collections.Counter[str]) -> dict[str, int]:
+        total: collections.Counter[str] = collections.Counter()
+        for c in (self.counters, self.inbox.counters, self.publisher.counters, *extra):
+            total.update(c)
+        return dict(total)
+
+    def maybe_report_health(self, *extra: collections.Counter[str], force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last_health < self.health_period_s:
+            return
+        self._last_health = now
+        h = Health(header=Header(seq=-1, stamp_ns=time.time_ns(), frame_id=self.name), service=self.name,
+                   counters=self.all_counters(*extra))
+        payload, encoding = encode(h)
+        self.session.put(self.keys.health(self.name), payload, encoding=zenoh.Encoding(encoding))
+
+
+def _install_signals(stop: threading.Event, inbox: Inbox) -> None:
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+        inbox.wake()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+
+@contextmanager
+def open_service(name: str, args: argparse.Namespace) -> Iterator[Service]:
+    """Open the zenoh session (closed on exit, so no callback outlives the interpreter) and
+    declare ``irisnav/<cell>/alive/<name>``."""
+    name = getattr(args, "name", None) or name
+    log = logging.getLogger(f"irisnav.{name}")
+    keys = keys_from_args(args)
+    conf = config_from_args(args)
+    stop = threading.Event()
+    inbox = Inbox()
+    _install_signals(stop, inbox)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise BadInput(f"cannot open zenoh session: {exc}") from None
+    with session:
+        token = session.liveliness().declare_token(keys.alive(name))
+        svc = Service(name, session, keys, Publisher(session, keys), inbox, stop, log,
+                      health_period_s=getattr(args, "health_period", 1.0))
+        log.info("started (cell=%s camera=%s)", keys.cell, keys.camera)
+        try:
+            yield svc
+        finally:
+            log.info("stopping; counters %s", svc.all_counters())
+            for sub in svc._subs:
+                sub.undeclare()
+            token.undeclare()
+
+
+def run_loop(svc: Service, stage: str, node: Node, tick: Callable[[int], Outputs] | None = None,
+             tick_period_s: float = 0.2) -> None:
+    """Receive, decode (rejecting bad messages with a counted reason), handle, trace, publish."""
+    next_tick = time.monotonic()
+    while not svc.stop.is_set():
+        item = svc.inbox.get(timeout=tick_period_s if tick is None else max(0.0, next_tick - time.monotonic()))
+        if item is not None:
+            try:
+                msg = decode_for_topic(item)
+            except DecodeError as exc:
+                svc.counters[f"rejected.{exc.reason}"] += 1
+                svc.log.warning("rejected message on %s: %s", item.topic, exc)
+                continue
+            try:
+                outs = node.handle(item.topic, msg, time.time_ns())
+            except Exception:  # a node bug must not take the service down; count and log it
+                svc.counters["rejected.node_error"] += 1
+                svc.log.exception("node failed on %s seq=%s", item.topic, msg.header.seq)
+                continue
+            publish_traced(svc, stage, outs, item.arrival_ns)
+        if tick is not None and time.monotonic() >= next_tick:
+            next_tick = time.monotonic() + tick_period_s
+            publish_traced(svc, stage, tick(time.time_ns()), None)
+        svc.maybe_report_health(node.counters)
+
+
+def publish_traced(svc: Service, stage: str, outs: Sequence[tuple[str, Message]], in_ns: int | None) -> None:
+    for topic, out in outs:
+        if in_ns is not None:
+            out = msgspec.structs.replace(out, header=out.header.traced(stage, in_ns))
+        svc.publisher.put(topic, out)
+
+
+def service_main(name: str, body: Callable[[argparse.Namespace], int | None],
+                 parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> int:
+    """Parse args, set up logging, run ``body``; a BadInput is one clear line and exit status 2."""
+    args = parser.parse_args(argv)
+    log = setup_logging(name, getattr(args, "verbose", False))
+    try:
+        return int(body(args) or 0)
+    except BadInput as exc:
+        log.error("%s", exc)
+        return BadInput.exit_code
+    except KeyboardInterrupt:
+        return 0
