@@ -1,0 +1,39 @@
+# irisnav: `make demo` and `make test` are all a newcomer needs (they create .venv themselves).
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# keep Rerun's and onnxruntime's per-user files inside the project
+export XDG_CONFIG_HOME := $(CURDIR)/.cache/xdg/config
+export XDG_DATA_HOME := $(CURDIR)/.cache/xdg/data
+export XDG_CACHE_HOME := $(CURDIR)/.cache/xdg/cache
+export OMP_NUM_THREADS ?= 1
+
+.PHONY: venv test test-fast test-distributed demo lint bench clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev,train]"
+	@touch $@
+
+test: venv
+	@$(PY) -m pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests: that is a failure here"; exit 1; fi; \
+	exit $$rc
+
+test-fast: venv
+	$(PY) -m pytest -q -m "not slow"
+
+demo: venv
+	$(PY) -m irisnav demo deploy/local.toml --duration 20 --rrd demo.rrd --mcap demo.mcap
+
+lint: venv
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy schemas services irisnav
+
+clean:
+	rm -rf .cache demo.rrd demo.mcap .pytest_cache .mypy_cache .ruff_cache

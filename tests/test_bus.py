@@ -1,0 +1,88 @@
+"""Real zenoh peers on 127.0.0.1: typed publish/subscribe, newest-only inbox, rejections."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import zenoh
+
+from schemas import EyePose, Header, RawImage
+from services.common.bus import Inbox, Publisher, Received, decode_for_topic, subscribe, zenoh_config
+from services.common.images import frame_to_raw
+from services.common.topics import Keys
+from tests.golden.make_golden import samples
+
+
+def _pair(port: int) -> tuple[zenoh.Session, zenoh.Session]:
+    a = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"]))
+    b = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], []))
+    return a, b
+
+
+def _wait(pred, timeout_s: float = 10.0) -> bool:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_typed_messages_cross_two_peers_on_loopback(port: int) -> None:
+    keys = Keys("t1", "c1")
+    a, b = _pair(port)
+    with a, b:
+        inbox = Inbox()
+        sub = subscribe(b, keys, inbox, "image", "queue")
+        pub = Publisher(a, keys)
+        assert pub.wait_matching("image", 10.0, __import__("threading").Event())
+        frame = np.random.default_rng(0).integers(0, 255, (1080, 1920, 3), dtype=np.uint8)
+        for seq in range(5):
+            pub.put("image", frame_to_raw(frame, Header(seq=seq, stamp_ns=seq)))
+        got = []
+        while len(got) < 5:
+            item = inbox.get(timeout=10.0)
+            assert item is not None, "frames did not arrive"
+            got.append(decode_for_topic(item))
+        assert [m.header.seq for m in got] == list(range(5))
+        assert all(isinstance(m, RawImage) and np.array_equal(
+            np.frombuffer(m.data, np.uint8).reshape(frame.shape), frame) for m in got)
+        assert pub.counters["published.image"] == 5
+        sub.undeclare()
+
+
+def test_latest_inbox_keeps_only_the_newest_and_counts_skips() -> None:
+    inbox = Inbox()
+    inbox.add("image", "latest")
+    inbox.add("arm/enable", "queue", maxlen=3)
+    for i in range(5):
+        inbox.push(Received("image", bytes([i]), "x", i))
+        inbox.push(Received("arm/enable", bytes([i]), "x", i))
+    first = inbox.get(0.1)
+    assert first is not None and first.topic == "image" and first.payload == bytes([4])
+    queued = [inbox.get(0.1) for _ in range(3)]
+    assert [q.payload for q in queued if q] == [bytes([2]), bytes([3]), bytes([4])]
+    assert inbox.get(0.05) is None
+    assert inbox.counters["skipped.image"] == 4 and inbox.counters["dropped.arm/enable"] == 2
+
+
+def test_wrong_type_on_a_topic_is_rejected() -> None:
+    from schemas import WrongType, encode
+
+    payload, enc = encode(samples()["EyePose"])
+    try:
+        decode_for_topic(Received("image", payload, enc, 0))
+    except WrongType as exc:
+        assert "does not belong on topic image" in str(exc)
+    else:
+        raise AssertionError("an EyePose on the image topic must be rejected")
+    assert isinstance(decode_for_topic(Received("eye", payload, enc, 0)), EyePose)
+
+
+def test_multicast_scouting_is_off_by_default() -> None:
+    conf = zenoh_config("peer", [], [])
+    assert conf.get_json("scouting/multicast/enabled") == "false" or conf.get_json(
+        "scouting/multicast/enabled") is False
+    lease = zenoh_config("peer", [], [], lease_ms=1500)
+    assert str(lease.get_json("transport/link/tx/lease")) == "1500"
