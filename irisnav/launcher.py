@@ -89,6 +89,7 @@ class Child:
     backoff_s: float = 1.0
     next_start: float = 0.0
     done: bool = False
+    launched: bool = False
     exit_codes: list[int] = field(default_factory=list)
 
 
@@ -135,6 +136,7 @@ class Supervisor:
         child.proc = subprocess.Popen(child.argv, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
                                       start_new_session=True)
         child.started = time.monotonic()
+        child.launched = True
         log.info("started %s (pid %d)", child.spec.name, child.proc.pid)
 
     def _wait_alive(self, names: set[str], timeout_s: float) -> bool:
@@ -143,16 +145,14 @@ class Supervisor:
             with self._alive_lock:
                 if names <= self.alive:
                     return True
-            for c in self.children:
-                if c.proc is not None and c.proc.poll() is not None and c.spec.name in names:
-                    return False
+            self._check()  # a child that crashes while starting is restarted with back-off too
             self.stop.wait(0.02)
         return False
 
     def _check(self) -> None:
         now = time.monotonic()
         for c in self.children:
-            if c.done:
+            if c.done or not c.launched:
                 continue
             if c.proc is None:
                 if now >= c.next_start:

@@ -21,6 +21,7 @@ def body(args: argparse.Namespace) -> int:
     if not args.listen and not args.zenoh_config:
         args.listen = ["tcp/127.0.0.1:7447"]
     with open_service("router", args) as svc:
+        svc.ready()
         svc.log.info("router listening on %s", ", ".join(args.listen) or "(config file)")
         while not svc.stop.wait(1.0):
             svc.maybe_report_health()

@@ -151,6 +151,7 @@ def test_launcher_starts_restarts_and_stops_a_graph(tmp_path: Path, procs: list)
     with session(connect=[router]) as s:
         wait_alive(s, keys.alive("capture"), 30)
         wait_alive(s, keys.alive("pose"), 30)
+        assert wait_for_text(tmp_path / "up.log", "graph up", 30)
         pids = _child_pids(up.pid)
         pose_pid = next(p for p, cmd in pids.items() if "services.pose" in cmd)
         os.kill(pose_pid, signal.SIGKILL)
@@ -167,6 +168,15 @@ def test_launcher_starts_restarts_and_stops_a_graph(tmp_path: Path, procs: list)
     assert not _child_pids(up.pid), "every child is stopped"
     log = (tmp_path / "up.log").read_text()
     assert "pose crashed" in log and "graph up" in log
+
+
+def wait_for_text(path: Path, text: str, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text():
+            return True
+        time.sleep(0.05)
+    return False
 
 
 def _child_pids(ppid: int) -> dict[int, str]:

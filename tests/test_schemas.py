@@ -9,8 +9,19 @@ import msgspec
 import pytest
 
 from schemas import (
-    EllipseMsg, EyePose, Header, IrisFit, Malformed, RawImage, UnknownVersion, WrongType, decode, decode_any,
-    encode, encoding_of, registered,
+    EllipseMsg,
+    EyePose,
+    Header,
+    IrisFit,
+    Malformed,
+    RawImage,
+    UnknownVersion,
+    WrongType,
+    decode,
+    decode_any,
+    encode,
+    encoding_of,
+    registered,
 )
 from tests.golden.make_golden import HEADER, samples
 

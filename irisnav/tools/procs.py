@@ -25,7 +25,8 @@ def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-def spawn(args: Sequence[str], log_path: Path | None = None, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+def spawn(args: Sequence[str], log_path: Path | None = None,
+          env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
     """``python args...`` in its own process group, output to ``log_path`` (or inherited)."""
     out = open(log_path, "ab") if log_path else None  # noqa: SIM115 - handed to the child
     full_env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"), **(env or {}))

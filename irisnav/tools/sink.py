@@ -11,9 +11,9 @@ import json
 import sys
 from collections.abc import Sequence
 
+from schemas import DecodeError
 from services.common.bus import add_bus_args, decode_for_topic
 from services.common.run import add_service_args, open_service, service_main
-from schemas import DecodeError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,6 +33,7 @@ def body(args: argparse.Namespace) -> int:
     with open_service("sink", args) as svc:
         for t in args.topic:
             svc.subscribe(t, args.policy, maxlen=100_000)
+        svc.ready()
         while not svc.stop.is_set() and not (args.count and n >= args.count):
             item = svc.inbox.get(timeout=0.2)
             if item is None:

@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jpeg-quality", dest="jpeg_quality", type=int)
     p.add_argument("--wait-match", dest="wait_match_s", type=float,
                    help="seconds to wait for a subscriber before the first frame")
+    p.add_argument("--wait-alive", dest="wait_alive", action="append", default=None, metavar="SERVICE",
+                   help="wait for this service's liveliness before the first frame (repeatable)")
+    p.add_argument("--stamp", choices=["wall", "media"], help="header stamps: capture clock or media time")
     add_service_args(p)
     add_bus_args(p)
     return p
@@ -71,8 +74,13 @@ def _wait_ack(svc: Service, seq: int, timeout_s: float) -> bool:
 def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) -> None:
     rate = cfg.rate if cfg.rate is not None else (source.fps or 0.0)
     period = 1.0 / rate if rate > 0 else 0.0
+    media_rate = source.fps or rate or 30.0
     if cfg.ack:
         svc.subscribe(cfg.ack, "queue")
+    svc.ready()
+    missing = svc.wait_alive(cfg.wait_alive, cfg.wait_alive_s)
+    if missing:
+        raise BadInput(f"services not alive after {cfg.wait_alive_s:.0f} s: {', '.join(missing)}")
     if not svc.publisher.wait_matching("image", cfg.wait_match_s, svc.stop):
         svc.log.warning("no subscriber for frames after %.1f s; publishing anyway", cfg.wait_match_s)
     svc.log.info("streaming %s at %s", source.name, f"{rate:g} frames/s" if period else "full speed")
@@ -83,8 +91,9 @@ def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) 
             if cfg.loop and source.rewind():
                 continue
             break
-        stamp = time.time_ns()
-        publish_traced(svc, "capture", node.frame(frame, stamp), stamp)
+        wall = time.time_ns()
+        stamp = wall if cfg.stamp == "wall" else round(node.seq * 1e9 / media_rate)
+        publish_traced(svc, "capture", node.frame(frame, stamp), wall)
         if cfg.ack and not _wait_ack(svc, node.seq - 1, cfg.ack_timeout_s):
             svc.counters["ack_timeout"] += 1
             svc.log.warning("no ack for frame %d within %.1f s", node.seq - 1, cfg.ack_timeout_s)
@@ -97,8 +106,9 @@ def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) 
 
 
 def body(args: argparse.Namespace) -> int:
-    overrides = {k: getattr(args, k) for k in ("source", "calibration", "rate", "ack", "ack_timeout_s", "frames",
-                                                "loop", "transport", "jpeg_quality", "wait_match_s")}
+    names = ("source", "calibration", "rate", "ack", "ack_timeout_s", "frames", "loop", "transport", "jpeg_quality",
+             "wait_match_s", "wait_alive", "stamp")
+    overrides = {k: getattr(args, k) for k in names}
     cfg = load_settings(CaptureConfig, args.config, overrides, section="capture")
     source = open_source(cfg.source)
     calibration = load_calibration(cfg.calibration) if cfg.calibration else source.calibration

@@ -22,6 +22,11 @@ class CaptureConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     camera_info_every: int = 30
     wait_match_s: float = 10.0
     frame_id: str = "camera"
+    #: header stamp: "wall" (capture clock) or "media" (frame index / source rate, reproducible replays)
+    stamp: Literal["wall", "media"] = "wall"
+    #: services whose liveliness must be visible before the first frame (a whole graph is listening)
+    wait_alive: list[str] = msgspec.field(default_factory=list)
+    wait_alive_s: float = 30.0
 
     def validate(self) -> None:
         if ":" not in self.source:

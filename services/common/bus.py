@@ -124,7 +124,7 @@ class Publisher:
         """Wait until some subscriber matches ``topic`` (so a replayed first frame is not lost)."""
         pub = self._publisher(topic)
         deadline = time.monotonic() + timeout_s
-        while not pub.matching_status.matching:
+        while not getattr(pub.matching_status, "matching", False):
             if stop.is_set() or time.monotonic() >= deadline:
                 return False
             stop.wait(0.01)

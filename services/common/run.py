@@ -63,6 +63,26 @@ class Service:
     health_period_s: float = 1.0
     _last_health: float = 0.0
     _subs: list[zenoh.Subscriber] = field(default_factory=list)
+    _token: zenoh.LivelinessToken | None = None
+
+    def ready(self) -> None:
+        """Declare ``irisnav/<cell>/alive/<name>``: call after subscribing, so a peer that sees the
+        token can rely on this service receiving what it publishes next."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+            self.log.info("ready (cell=%s camera=%s)", self.keys.cell, self.keys.camera)
+
+    def wait_alive(self, services: Sequence[str], timeout_s: float) -> list[str]:
+        """Wait until every named service's liveliness token is visible; return those still missing."""
+        deadline = time.monotonic() + timeout_s
+        missing = list(services)
+        while missing and not self.stop.is_set() and time.monotonic() < deadline:
+            missing = [s for s in missing
+                       if not any(r.ok is not None for r in self.session.liveliness().get(self.keys.alive(s),
+                                                                                            timeout=0.5))]
+            if missing:
+                self.stop.wait(0.05)
+        return missing
 
     def subscribe(self, topic: str, policy: Literal["latest", "queue"] = "latest", maxlen: int = 64) -> None:
         self._subs.append(subscribe(self.session, self.keys, self.inbox, topic, policy, maxlen))
@@ -109,22 +129,22 @@ def open_service(name: str, args: argparse.Namespace) -> Iterator[Service]:
     except zenoh.ZError as exc:
         raise BadInput(f"cannot open zenoh session: {exc}") from None
     with session:
-        token = session.liveliness().declare_token(keys.alive(name))
         svc = Service(name, session, keys, Publisher(session, keys), inbox, stop, log,
                       health_period_s=getattr(args, "health_period", 1.0))
-        log.info("started (cell=%s camera=%s)", keys.cell, keys.camera)
         try:
             yield svc
         finally:
             log.info("stopping; counters %s", svc.all_counters())
             for sub in svc._subs:
                 sub.undeclare()
-            token.undeclare()
+            if svc._token is not None:
+                svc._token.undeclare()
 
 
 def run_loop(svc: Service, stage: str, node: Node, tick: Callable[[int], Outputs] | None = None,
              tick_period_s: float = 0.2) -> None:
     """Receive, decode (rejecting bad messages with a counted reason), handle, trace, publish."""
+    svc.ready()
     next_tick = time.monotonic()
     while not svc.stop.is_set():
         item = svc.inbox.get(timeout=tick_period_s if tick is None else max(0.0, next_tick - time.monotonic()))

@@ -1,0 +1,87 @@
+"""Settings of the pose stage (defaults work for the paper's setup)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Literal
+
+import msgspec
+
+from services.pose.core import FilterParams
+
+
+class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Pose stage settings.
+
+    - ``method``: "exact" perspective circle pose, or the paper's weak-perspective "paper" formulas.
+    - ``iris_radius_mm`` / ``eyeball_radius_mm``: eye model; the eyeball centre lies
+      ``sqrt(R^2 - r^2)`` behind the iris centre.
+    - ``frontal_deg`` / ``min_separation_px``: below these (angle between the two candidate normals,
+      pixel distance between their projected eyeball centres) the sclera cannot tell the candidates
+      apart and continuity with the previous normal decides.
+    - ``continuity_timeout_s``: the previous normal is forgotten after this long without a pose.
+    - ``filter_*``: One-Euro smoothing of centre and normal (see ``core.FilterParams``); lag is at
+      most ``1 / (2 pi filter_min_cutoff_hz)`` s (31.8 ms for 5 Hz: under one frame at 30 Hz).
+    - ``consistency_mm`` / ``consistency_deg``: the frame-to-frame change (raw measurement against the
+      previous estimate) that lowers the temporal part of the confidence to ``exp(-1/2)``.
+    - ``undistort``: map the ellipse and sclera centre through the calibration's distortion first
+      (turn off if the fit stage already publishes undistorted pixels).
+    - ``min_minor_px`` / ``max_tilt_deg`` / ``max_outside_px``: input sanity limits: smallest usable
+      minor semi-axis, most oblique view (``arccos(b / a)``), and how far beyond the image border the
+      ellipse may lie (the ellipse's centre may be at most ``a + max_outside_px`` outside).
+    """
+
+    method: Literal["exact", "paper"] = "exact"
+    iris_radius_mm: float = 5.9
+    eyeball_radius_mm: float = 12.0
+    frontal_deg: float = 5.0
+    min_separation_px: float = 4.0
+    continuity_timeout_s: float = 0.5
+    filter_enabled: bool = True
+    filter_min_cutoff_hz: float = 5.0
+    filter_beta_center: float = 0.05
+    filter_beta_normal: float = 1.0
+    filter_d_cutoff_hz: float = 1.0
+    filter_reset_gap_s: float = 0.1
+    filter_reset_jump_mm: float = 5.0
+    filter_reset_jump_deg: float = 20.0
+    consistency_mm: float = 2.0
+    consistency_deg: float = 5.0
+    undistort: bool = True
+    min_minor_px: float = 2.0
+    max_tilt_deg: float = 80.0
+    max_outside_px: float = 0.0
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad field."""
+        if self.method not in ("exact", "paper"):
+            raise ValueError(f"method: {self.method!r} is not 'exact' or 'paper'")
+        positive = (
+            "iris_radius_mm", "frontal_deg", "continuity_timeout_s", "filter_min_cutoff_hz",
+            "filter_d_cutoff_hz", "filter_reset_gap_s", "filter_reset_jump_mm", "filter_reset_jump_deg",
+            "consistency_mm", "consistency_deg", "min_minor_px",
+        )
+        for name in positive:
+            _check(name, getattr(self, name), lambda v: v > 0, "must be positive")
+        for name in ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px"):
+            _check(name, getattr(self, name), lambda v: v >= 0, "must be >= 0")
+        _check("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
+               f"must exceed iris_radius_mm={self.iris_radius_mm}")
+        _check("max_tilt_deg", self.max_tilt_deg, lambda v: 0 < v < 90, "must be in (0, 90)")
+
+    def filter_params(self) -> FilterParams:
+        return FilterParams(
+            min_cutoff_hz=self.filter_min_cutoff_hz,
+            beta_center=self.filter_beta_center,
+            beta_normal=self.filter_beta_normal,
+            d_cutoff_hz=self.filter_d_cutoff_hz,
+            reset_gap_s=self.filter_reset_gap_s,
+            reset_jump_mm=self.filter_reset_jump_mm,
+            reset_jump_deg=self.filter_reset_jump_deg,
+        )
+
+
+def _check(name: str, value: float, ok: Callable[[float], bool], what: str) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and ok(value)):
+        raise ValueError(f"{name}: {value!r} {what}")

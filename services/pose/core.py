@@ -1,0 +1,391 @@
+"""Eye pose from the iris ellipse: pure geometry, no I/O.
+
+Frames and conventions (design.md §4): camera frame is OpenCV's (x right, y down, z forward),
+positions in mm; a circle's ``normal`` points towards the camera side (out of the eye through
+the pupil), so an iris facing the camera has ``normal ≈ (0, 0, -1)`` and ``normal · center < 0``.
+
+Two pose methods:
+
+- :func:`circle_poses_from_conic` / :func:`exact_pose`: the exact perspective pose of a circle of
+  known radius from its image conic (Safaee-Rad et al. 1992; Chen et al. 2004). The back-projected
+  cone ``X^T Q X = 0`` with ``Q = K^T C K`` has eigenvalues ``l1 >= l2 > 0 > l3`` (after fixing the
+  conic's arbitrary sign). Then ``Q - l2 I`` is a pair of planes, so
+  ``X^T Q X = l2 |X|^2 - (l1 - l3) (n1 . X)(n2 . X)`` with, in the eigenframe,
+  ``n1,2 = (±sqrt((l1 - l2)/(l1 - l3)), 0, sqrt((l2 - l3)/(l1 - l3)))``. On a plane ``n1 . X = d``
+  the cone meets a sphere through the origin, i.e. a circle: planes with normal n1 (or n2) are
+  exactly the circular sections. Its centre is ``d (k n2 - (k m - 1) n1)`` with
+  ``k = (l1 - l3) / (2 l2)``, ``m = n1 . n2``, and its radius gives ``|d| = r l2 / sqrt(-l1 l3)``.
+  The sign of ``d`` puts the centre in front of the camera. Swapping n1 and n2 gives the second
+  solution; when ``l1 == l2`` (a circle seen head-on, on the optical axis) both coincide.
+- :func:`paper_pose`: the paper's weak-perspective formulas, converted to this frame (see there).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from services.common.geometry import (
+    Ellipse,
+    FloatArray,
+    angle_between_deg,
+    conic_to_ellipse,
+    ellipse_points,
+    ellipse_to_conic,
+)
+
+Rule = Literal["sclera", "continuity", "none"]
+
+
+class PoseError(ValueError):
+    """The input cannot give a pose (degenerate conic, bad ellipse, bad intrinsics)."""
+
+
+@dataclass(frozen=True)
+class CirclePose:
+    """One solution: the circle's centre (mm, camera frame) and its unit normal (towards the camera)."""
+
+    center: FloatArray
+    normal: FloatArray
+
+
+Candidates = tuple[CirclePose, CirclePose]
+
+
+# --------------------------------------------------------------------------- exact perspective pose
+
+
+def circle_poses_from_conic(C: FloatArray, K: FloatArray, radius_mm: float) -> Candidates:
+    """The two poses of a circle of radius ``radius_mm`` whose image is the conic ``C`` (pixels).
+
+    Raises :class:`PoseError` if ``C`` is not the image of a real ellipse in front of the camera.
+    """
+    if not radius_mm > 0:
+        raise PoseError(f"radius_mm={radius_mm} must be positive")
+    C = np.asarray(C, dtype=np.float64)
+    if not np.linalg.det(C[:2, :2]) > 0:
+        raise PoseError("conic is not the image of a real ellipse (it is a hyperbola or parabola)")
+    Q = K.T @ C @ K
+    Q = (Q + Q.T) / 2.0
+    if not np.all(np.isfinite(Q)):
+        raise PoseError("conic or intrinsics have a non-finite value")
+    evals, evecs = np.linalg.eigh(Q)
+    if np.count_nonzero(evals > 0) == 1:  # the conic's overall sign is arbitrary: want (+, +, -)
+        evals, evecs = -evals[::-1], evecs[:, ::-1]
+    l3, l2, l1 = evals  # ascending after eigh: l3 < 0 < l2 <= l1
+    if not (l3 < 0 < l2 <= l1):
+        raise PoseError(f"conic is not the image of a real ellipse (cone eigenvalues {evals})")
+    V = evecs[:, [2, 1, 0]]  # columns: eigenvectors of l1, l2, l3
+    span = l1 - l3
+    h = math.sqrt(max(l1 - l2, 0.0) / span)
+    g = math.sqrt(max(l2 - l3, 0.0) / span)
+    dist = radius_mm * l2 / math.sqrt(-l1 * l3)
+    k = span / (2.0 * l2)
+    m = g * g - h * h  # n1 . n2
+    return (
+        _circle_solution(V, np.array([h, 0.0, g]), np.array([-h, 0.0, g]), dist, k, m),
+        _circle_solution(V, np.array([-h, 0.0, g]), np.array([h, 0.0, g]), dist, k, m),
+    )
+
+
+def _circle_solution(V: FloatArray, n1: FloatArray, n2: FloatArray, dist: float, k: float, m: float) -> CirclePose:
+    """Centre and normal of the circular section of the cone on the plane ``n1 . X = ±dist``."""
+    n1c, n2c = V @ n1, V @ n2
+    w = k * n2c - (k * m - 1.0) * n1c  # centre for d = 1
+    if w[2] == 0.0:
+        raise PoseError("circle centre lies in the camera plane")
+    d = dist if w[2] > 0 else -dist
+    normal = -math.copysign(1.0, d) * n1c  # normal . centre = -|d| < 0: faces the camera
+    return CirclePose(center=d * w, normal=normal / np.linalg.norm(normal))
+
+
+def exact_pose(e: Ellipse, K: FloatArray, radius_mm: float) -> Candidates:
+    """:func:`circle_poses_from_conic` for an :class:`Ellipse` in (undistorted) pixels."""
+    return circle_poses_from_conic(ellipse_to_conic(e), K, radius_mm)
+
+
+def undistort_ellipse(e: Ellipse, K: FloatArray, D: FloatArray, n_points: int = 72) -> Ellipse:
+    """The ellipse through the undistorted images of ``n_points`` points of ``e`` (OpenCV model ``D``).
+
+    A circle projects to an exact ellipse only in undistorted pixels; this maps an ellipse fitted
+    in the raw image there (exact up to the distortion's curvature over the ellipse).
+    """
+    pts = ellipse_points(e, n_points).reshape(-1, 1, 2)
+    und = cv2.undistortPoints(pts, K, np.asarray(D, dtype=np.float64), P=K)
+    try:
+        return conic_to_ellipse(fit_conic(np.asarray(und, dtype=np.float64).reshape(-1, 2)))
+    except ValueError as exc:
+        raise PoseError(f"undistorted {e} is not an ellipse: {exc}") from exc
+
+
+def fit_conic(points: FloatArray) -> FloatArray:
+    """Algebraic least-squares conic through (N >= 5, 2) points, in float64 (exact for exact points)."""
+    mean = points.mean(axis=0)
+    scale = float(np.sqrt(((points - mean) ** 2).sum(axis=1).mean())) or 1.0
+    x, y = ((points - mean) / scale).T
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
+    A, B, Cc, D, E, F = np.linalg.svd(design)[2][-1]
+    conic_n = np.array([[A, B / 2, D / 2], [B / 2, Cc, E / 2], [D / 2, E / 2, F]])
+    T = np.array([[1 / scale, 0, -mean[0] / scale], [0, 1 / scale, -mean[1] / scale], [0, 0, 1]])
+    return np.asarray(T.T @ conic_n @ T, dtype=np.float64)
+
+
+def undistort_point(p: tuple[float, float], K: FloatArray, D: FloatArray) -> tuple[float, float]:
+    """One pixel through the inverse of the OpenCV distortion ``D`` (result in pixels of ``K``)."""
+    und = cv2.undistortPoints(np.array([[p]], dtype=np.float64), K, np.asarray(D, dtype=np.float64), P=K)
+    return float(und[0, 0, 0]), float(und[0, 0, 1])
+
+
+# --------------------------------------------------------------------------- the paper's formulas
+
+
+def paper_pose(e: Ellipse, K: FloatArray, radius_mm: float) -> Candidates:
+    """The paper's weak-perspective pose, in the project's frame and normal convention.
+
+    The paper's equations, with ``a``/``b`` the semi-axes and ``(pr_x, pr_y)`` the principal point::
+
+        Ir_z = f_z Ir_R / a,   Ir_x = -Ir_z (p_x - pr_x) / f_x,   Ir_y = Ir_z (p_y - pr_y) / f_y
+        theta = arccos(b / a),  n = [-sin(theta) cos(psi), -sin(theta) sin(psi), cos(theta)]
+        d = |(Ir_x, Ir_y)|,  gamma = arctan(d / Ir_z),  l = [Ir_y / d, Ir_x / d, 0],
+        n' = Rodrigues(n; l, gamma)
+
+    How they are read here, and why:
+
+    - Positions: ``Ir_x`` has its sign flipped, so the paper's position frame has x to the left
+      (``x_cam = -Ir_x``, ``y_cam = Ir_y``, ``z_cam = Ir_z``).
+    - ``psi`` must be the angle of the *minor* axis (OpenCV's RotatedRect angle when its width is the
+      minor axis): a tilted circle foreshortens along its tilt direction, so the normal's image-plane
+      component lies along the minor axis. With the major-axis angle the tilt would be 90° off. Here
+      ``psi = angle_deg + 90°``, measured in image axes (x right, y down).
+    - Normals: ``n_z = cos(theta) > 0`` for an iris facing the camera, so the normal's frame has z
+      towards the camera: (x right, y down, z backwards) = ``diag(1, 1, -1)`` of the camera frame.
+      In that frame ``l = [Ir_y, Ir_x, 0] / d = [y_cam, -x_cam, 0] / d`` is perpendicular to the
+      offset, and rotating by ``gamma`` about it is exactly the rotation that turns the optical axis
+      onto the line of sight ``(x, y, z) / |.|`` (the weak-perspective view direction) — the only
+      reading under which the correction is a rotation towards the line of sight. So ``n'`` is
+      computed as written in that frame and converted with ``n_cam = diag(1, 1, -1) n'``. (Checked
+      on 3000 random views 100 mm away, tilts up to 45°: mean error 10.0° with this reading, 17.3°
+      without the correction, 32.5° with the opposite rotation.)
+    - ``f_z = (f_x + f_y) / 2`` as in the paper; the paper's "screen centre" is taken to be the
+      principal point of ``K``.
+    - The two candidates are ``±theta`` (mirrored tilt), as the ellipse alone cannot tell them apart.
+    """
+    if not (e.a >= e.b > 0) or not radius_mm > 0:
+        raise PoseError(f"ellipse semi-axes a={e.a}, b={e.b} / radius {radius_mm} are not usable")
+    fx, fy, px, py = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    ir_z = (fx + fy) / 2.0 * radius_mm / e.a
+    ir_x = -ir_z * (e.cx - px) / fx
+    ir_y = ir_z * (e.cy - py) / fy
+    center = np.array([-ir_x, ir_y, ir_z])
+    theta = math.acos(min(1.0, e.b / e.a))
+    psi = math.radians(e.angle_deg + 90.0)
+    d = math.hypot(ir_x, ir_y)
+    gamma = math.atan2(d, ir_z)
+    axis = np.array([ir_y / d, ir_x / d, 0.0]) if d > 0 else np.array([1.0, 0.0, 0.0])
+    to_camera_frame = np.diag([1.0, 1.0, -1.0])
+    poses = []
+    for t in (theta, -theta):
+        n = np.array([-math.sin(t) * math.cos(psi), -math.sin(t) * math.sin(psi), math.cos(t)])
+        n = to_camera_frame @ _rodrigues(n, axis, gamma)
+        poses.append(CirclePose(center=center, normal=n / np.linalg.norm(n)))
+    return poses[0], poses[1]
+
+
+def _rodrigues(v: FloatArray, axis: FloatArray, angle: float) -> FloatArray:
+    c, s = math.cos(angle), math.sin(angle)
+    return v * c + np.cross(axis, v) * s + axis * float(axis @ v) * (1.0 - c)
+
+
+# --------------------------------------------------------------------------- ambiguity
+
+
+def implied_eyeball_center(
+    center: FloatArray, normal: FloatArray, eyeball_radius_mm: float, iris_radius_mm: float
+) -> FloatArray:
+    """Eyeball centre behind the iris: ``center - sqrt(R^2 - r^2) * normal`` (≈10.45 mm for 12, 5.9)."""
+    if not eyeball_radius_mm > iris_radius_mm > 0:
+        raise PoseError(f"need eyeball radius {eyeball_radius_mm} > iris radius {iris_radius_mm} > 0")
+    depth = math.sqrt(eyeball_radius_mm**2 - iris_radius_mm**2)
+    return np.asarray(center, dtype=np.float64) - depth * np.asarray(normal, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Choice:
+    """Which candidate was taken, by which rule, and how clearly.
+
+    ``margin`` in [0, 1]: for "sclera", ``(d_other - d_chosen) / |p_0 - p_1|`` with ``d`` the pixel
+    distances from the sclera centre to the projected eyeball centres ``p_i`` (0 = equidistant,
+    1 = at the chosen ``p_i`` or beyond it on the line through both); for "continuity", the same with
+    angles to the previous normal; 0 for "none". ``separation_deg`` is the angle between the two
+    candidate normals.
+    """
+
+    pose: CirclePose
+    index: int
+    rule: Rule
+    margin: float
+    separation_deg: float
+
+
+def choose_solution(
+    candidates: Candidates,
+    sclera_center_px: tuple[float, float] | None,
+    K: FloatArray,
+    previous_normal: FloatArray | None,
+    *,
+    eyeball_radius_mm: float = 12.0,
+    iris_radius_mm: float = 5.9,
+    frontal_deg: float = 5.0,
+    min_separation_px: float = 4.0,
+) -> Choice:
+    """Resolve the two-fold ambiguity.
+
+    Sclera rule: take the candidate whose implied eyeball centre projects closest to the sclera
+    centre. It cannot tell when the normals are within ``frontal_deg`` (near frontal) or the two
+    projected eyeball centres are within ``min_separation_px``; then, or without a sclera centre,
+    take the candidate closest to ``previous_normal`` ("continuity"), else the first ("none").
+    """
+    separation = angle_between_deg(candidates[0].normal, candidates[1].normal)
+    if sclera_center_px is not None and separation >= frontal_deg:
+        projected = [_project(implied_eyeball_center(c.center, c.normal, eyeball_radius_mm, iris_radius_mm), K)
+                     for c in candidates]
+        spread = float(np.linalg.norm(projected[0] - projected[1]))
+        if spread >= min_separation_px:
+            s = np.asarray(sclera_center_px, dtype=np.float64)
+            dists = [float(np.linalg.norm(p - s)) for p in projected]
+            return _decide(candidates, dists, spread, "sclera", separation)
+    if previous_normal is not None:
+        angles = [angle_between_deg(c.normal, previous_normal) for c in candidates]
+        return _decide(candidates, angles, separation, "continuity", separation)
+    return Choice(candidates[0], 0, "none", 0.0, separation)
+
+
+def _decide(candidates: Candidates, costs: list[float], spread: float, rule: Rule, separation: float) -> Choice:
+    i = int(np.argmin(costs))
+    margin = (costs[1 - i] - costs[i]) / spread if spread > 0 else 0.0
+    return Choice(candidates[i], i, rule, float(min(1.0, max(0.0, margin))), separation)
+
+
+def _project(p: FloatArray, K: FloatArray) -> FloatArray:
+    q = K @ p
+    return np.asarray(q[:2] / q[2], dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- temporal filter
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """One-Euro filter settings (Casiez et al. 2012) for the centre (mm) and the normal.
+
+    The smoothed value lags a steady ramp by ``1 / (2 pi cutoff)`` seconds, at most
+    ``1 / (2 pi min_cutoff_hz)`` (31.8 ms, under one frame at 30 Hz, for 5 Hz); ``beta_*`` raise the
+    cutoff with speed (per mm/s for the centre, per rad/s for the normal) so fast motion lags less.
+    """
+
+    min_cutoff_hz: float = 5.0
+    beta_center: float = 0.05
+    beta_normal: float = 1.0
+    d_cutoff_hz: float = 1.0
+    reset_gap_s: float = 0.1
+    reset_jump_mm: float = 5.0
+    reset_jump_deg: float = 20.0
+
+
+@dataclass(frozen=True)
+class EuroState:
+    t_s: float
+    x: FloatArray
+    dx: FloatArray
+
+
+@dataclass(frozen=True)
+class PoseFilterState:
+    center: EuroState
+    normal: EuroState
+
+    @property
+    def unit_normal(self) -> FloatArray:
+        return np.asarray(self.normal.x / np.linalg.norm(self.normal.x), dtype=np.float64)
+
+
+def _alpha(cutoff_hz: float, dt_s: float) -> float:
+    tau = 1.0 / (2.0 * math.pi * cutoff_hz)
+    return 1.0 / (1.0 + tau / dt_s)
+
+
+def one_euro_step(state: EuroState, x: FloatArray, t_s: float, min_cutoff_hz: float, beta: float,
+                  d_cutoff_hz: float) -> EuroState:
+    """One step of a vector One-Euro filter (``t_s`` must be after ``state.t_s``)."""
+    dt = t_s - state.t_s
+    a_d = _alpha(d_cutoff_hz, dt)
+    dx = a_d * (x - state.x) / dt + (1.0 - a_d) * state.dx
+    a = _alpha(min_cutoff_hz + beta * float(np.linalg.norm(dx)), dt)
+    return EuroState(t_s, a * x + (1.0 - a) * state.x, dx)
+
+
+def filter_pose(
+    state: PoseFilterState | None, center: FloatArray, normal: FloatArray, t_s: float, p: FilterParams
+) -> tuple[PoseFilterState, bool]:
+    """Smooth (centre, normal); returns the new state and whether the filter was (re)started.
+
+    Restarts when there is no state, time did not advance, the gap exceeds ``reset_gap_s`` (loss),
+    or the measurement jumped more than ``reset_jump_mm`` / ``reset_jump_deg`` from the estimate.
+    """
+    center = np.asarray(center, dtype=np.float64)
+    normal = np.asarray(normal, dtype=np.float64)
+    if state is None or _must_reset(state, center, normal, t_s, p):
+        zero = np.zeros(3)
+        return PoseFilterState(EuroState(t_s, center, zero), EuroState(t_s, normal, zero)), True
+    c = one_euro_step(state.center, center, t_s, p.min_cutoff_hz, p.beta_center, p.d_cutoff_hz)
+    n = one_euro_step(state.normal, normal, t_s, p.min_cutoff_hz, p.beta_normal, p.d_cutoff_hz)
+    return PoseFilterState(c, EuroState(n.t_s, n.x / np.linalg.norm(n.x), n.dx)), False
+
+
+def predict_pose(state: PoseFilterState, t_s: float) -> CirclePose:
+    """The filter's constant-velocity extrapolation of (centre, normal) to time ``t_s``."""
+    dt = t_s - state.center.t_s
+    n = state.normal.x + state.normal.dx * dt
+    return CirclePose(center=state.center.x + state.center.dx * dt, normal=n / np.linalg.norm(n))
+
+
+def _must_reset(state: PoseFilterState, center: FloatArray, normal: FloatArray, t_s: float, p: FilterParams) -> bool:
+    dt = t_s - state.center.t_s
+    return (
+        not 0.0 < dt <= p.reset_gap_s
+        or float(np.linalg.norm(center - state.center.x)) > p.reset_jump_mm
+        or angle_between_deg(normal, state.unit_normal) > p.reset_jump_deg
+    )
+
+
+# --------------------------------------------------------------------------- confidence
+
+
+def pose_confidence(
+    fit_confidence: float,
+    choice: Choice,
+    frontal_deg: float,
+    jump_mm: float | None,
+    jump_deg: float | None,
+    consistency_mm: float,
+    consistency_deg: float,
+) -> float:
+    """Confidence in [0, 1] = fit x ambiguity x temporal consistency.
+
+    - fit: the fit stage's confidence (clipped to [0, 1], NaN -> 0);
+    - ambiguity: 1 when the candidates are within ``frontal_deg`` (a wrong pick costs less than that),
+      else ``0.5 + 0.5 * margin`` (0.5 = a coin flip);
+    - temporal: ``exp(-(jump_mm / consistency_mm)^2 / 2 - (jump_deg / consistency_deg)^2 / 2)`` from
+      the raw measurement's distance to the predicted pose (:func:`predict_pose`), so steady motion
+      is not penalised; 1 without history (``None``).
+    """
+    fit = min(1.0, max(0.0, fit_confidence)) if math.isfinite(fit_confidence) else 0.0
+    ambiguity = 1.0 if choice.separation_deg < frontal_deg else 0.5 + 0.5 * choice.margin
+    temporal = 1.0
+    if jump_mm is not None and jump_deg is not None:
+        temporal = math.exp(-0.5 * (jump_mm / consistency_mm) ** 2 - 0.5 * (jump_deg / consistency_deg) ** 2)
+    return float(min(1.0, max(0.0, fit * ambiguity * temporal)))

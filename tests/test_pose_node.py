@@ -1,0 +1,282 @@
+"""PoseNode with built messages: calibration, fits, every frame answered, bad input counted."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import cv2
+import msgspec
+import numpy as np
+import pytest
+
+from schemas import (
+    CameraCalibration,
+    EllipseMsg,
+    EyePose,
+    Header,
+    IrisFit,
+    RawImage,
+    StageStamp,
+    decode,
+    encode,
+)
+from services.common.geometry import FloatArray, Intrinsics, angle_between_deg, conic_to_ellipse, project_circle_conic
+from services.pose.config import PoseConfig
+from services.pose.core import fit_conic
+from services.pose.node import PoseNode
+
+cv2.setNumThreads(1)
+
+CAM = Intrinsics(1920, 1080, 1400.0, 1400.0, 959.5, 539.5)
+DEPTH = math.sqrt(12.0**2 - 5.9**2)
+FRAME_NS = 33_333_333
+
+
+def calibration(D: tuple[float, ...] = (), model: str = "plumb_bob", K: tuple[float, ...] | None = None
+                ) -> CameraCalibration:
+    return CameraCalibration(header=Header(seq=0, stamp_ns=0), width=CAM.width, height=CAM.height,
+                             distortion_model=model, D=D, K=K if K is not None else tuple(CAM.K.ravel()))
+
+
+def gaze(yaw_deg: float, pitch_deg: float) -> FloatArray:
+    """Eye turned ``yaw`` about the camera's y axis after ``pitch`` about its x axis; (0, 0) faces the camera."""
+    p, y = math.radians(pitch_deg), math.radians(yaw_deg)
+    n = np.array([0.0, math.sin(p), -math.cos(p)])
+    return np.array([n[0] * math.cos(y) + n[2] * math.sin(y), n[1], -n[0] * math.sin(y) + n[2] * math.cos(y)])
+
+
+def fit_for(seq: int, eyeball: FloatArray, normal: FloatArray, *, sclera: bool = True, confidence: float = 0.9,
+            ) -> IrisFit:
+    """What a perfect fit stage would publish for this eye (truth from the geometry module)."""
+    center = eyeball + DEPTH * normal
+    e = conic_to_ellipse(project_circle_conic(CAM.K, center, normal, 5.9))
+    s = CAM.project(eyeball)[0]
+    header = Header(seq=seq, stamp_ns=1_000_000_000 + seq * FRAME_NS, frame_id="cam0",
+                    trace=(StageStamp("fit", 1, 2),))
+    return IrisFit(header=header, found=True, iris=EllipseMsg(*e), confidence=confidence,
+                   sclera_center_px=(float(s[0]), float(s[1])) if sclera else None)
+
+
+def bad_fit(seq: int, **ellipse: float) -> IrisFit:
+    good = {"cx": 900.0, "cy": 500.0, "a": 80.0, "b": 60.0, "angle_deg": 10.0}
+    return IrisFit(header=Header(seq=seq, stamp_ns=seq * FRAME_NS), found=True,
+                   iris=EllipseMsg(**{**good, **ellipse}), confidence=0.9)
+
+
+def one_eye(node: PoseNode, msg: IrisFit) -> EyePose:
+    out = node.handle("iris", msg, now_ns=0)
+    assert len(out) == 1 and out[0][0] == "eye"
+    pose = out[0][1]
+    assert isinstance(pose, EyePose)
+    assert pose.header == msg.header  # copied unchanged
+    decode(EyePose, *encode(pose))  # valid on the wire (runs EyePose.validate)
+    return pose
+
+
+EYEBALL = np.array([8.0, -5.0, 110.0])
+
+
+def test_calibration_then_fits_give_the_true_pose() -> None:
+    node = PoseNode()
+    assert node.handle("camera_info", calibration(), now_ns=0) == []
+    for seq, yaw in enumerate(range(-30, 31, 5)):
+        n = gaze(yaw, 30.0)
+        pose = one_eye(node, fit_for(seq, EYEBALL, n))
+        assert pose.tracked and pose.center_mm is not None and pose.normal is not None
+        assert pose.ambiguity == "sclera" and pose.method == "exact"
+        assert pose.eyeball_center_mm is not None
+        # the filter follows a 5 deg/frame turn (150 deg/s) less than one frame behind (measured <= 3.1 deg)
+        assert angle_between_deg(np.array(pose.normal), n) < 3.5
+        assert np.linalg.norm(np.array(pose.eyeball_center_mm) - EYEBALL) < 0.2
+        # consistency with the predicted pose dips while the filter learns the turn rate, then recovers
+        assert (0.3 if seq < 8 else 0.75) < pose.confidence <= 0.9
+    assert node.counters["tracked"] == 13 and node.counters["published.eye"] == 13
+
+
+def test_static_eye_is_exact_through_the_filter() -> None:
+    node = PoseNode()
+    node.handle("camera_info", calibration(), now_ns=0)
+    n = gaze(-20.0, 25.0)
+    for seq in range(5):
+        pose = one_eye(node, fit_for(seq, EYEBALL, n))
+    assert pose.normal is not None and pose.center_mm is not None
+    assert angle_between_deg(np.array(pose.normal), n) < 1e-5
+    assert np.linalg.norm(np.array(pose.center_mm) - (EYEBALL + DEPTH * n)) < 1e-6
+    assert pose.confidence == pytest.approx(0.9, abs=1e-6)
+
+
+def test_near_frontal_uses_continuity() -> None:
+    node = PoseNode(PoseConfig(filter_enabled=False))
+    node.handle("camera_info", calibration(), now_ns=0)
+    eyeball = np.array([0.0, 0.0, 110.0])
+    rules = []
+    for seq, yaw in enumerate((20.0, 12.0, 6.0, 2.0, 1.0, 0.5, 1.5)):
+        n = gaze(yaw, 0.0)
+        pose = one_eye(node, fit_for(seq, eyeball, n))
+        assert pose.normal is not None
+        assert angle_between_deg(np.array(pose.normal), n) < 1e-5
+        rules.append(pose.ambiguity)
+    assert rules[:3] == ["sclera"] * 3 and rules[-3:] == ["continuity"] * 3
+
+
+def test_missing_calibration_gives_untracked_poses() -> None:
+    node = PoseNode()
+    pose = one_eye(node, fit_for(1, EYEBALL, gaze(10.0, 10.0)))
+    assert not pose.tracked and pose.center_mm is None and pose.confidence == 0.0
+    assert pose.iris is not None  # the fit is passed on for display
+    assert node.counters["untracked.no_calibration"] == 1
+
+
+def test_not_found_gives_untracked_pose() -> None:
+    node = PoseNode()
+    node.handle("camera_info", calibration(), now_ns=0)
+    msg = IrisFit(header=Header(seq=4, stamp_ns=5), found=False, reason="no_region")
+    pose = one_eye(node, msg)
+    assert not pose.tracked
+    assert node.counters["untracked.not_found"] == 1
+
+
+@pytest.mark.parametrize(
+    ("ellipse", "reason"),
+    [
+        ({"a": 50.0, "b": 60.0}, "bad_ellipse"),
+        ({"a": 0.0, "b": 0.0}, "bad_ellipse"),
+        ({"cx": float("nan")}, "bad_ellipse"),
+        ({"b": float("inf")}, "bad_ellipse"),
+        ({"angle_deg": 200.0}, "bad_ellipse"),
+        ({"cx": 5000.0}, "outside_image"),
+        ({"cy": -300.0}, "outside_image"),
+        ({"a": 5000.0}, "outside_image"),
+        ({"b": 1.0}, "too_small"),
+        ({"b": 5.0}, "too_oblique"),
+    ],
+)
+def test_bad_ellipses_are_counted_logged_and_answered(ellipse: dict[str, float], reason: str,
+                                                      caplog: pytest.LogCaptureFixture) -> None:
+    node = PoseNode()
+    node.handle("camera_info", calibration(), now_ns=0)
+    with caplog.at_level(logging.WARNING, logger="irisnav.pose"):
+        pose = one_eye(node, bad_fit(3, **ellipse))
+    assert not pose.tracked
+    assert (pose.iris is None) == (reason == "bad_ellipse")  # only a valid ellipse is passed on for display
+    assert node.counters[f"rejected.{reason}"] == 1
+    assert sum(v for k, v in node.counters.items() if k.startswith("rejected.")) == 1
+    assert [r for r in caplog.records if reason in r.getMessage()], caplog.text
+
+
+def test_failed_undistortion_is_counted_as_degenerate() -> None:
+    node = PoseNode(PoseConfig(max_tilt_deg=89.5))
+    node.handle("camera_info", calibration(D=(50.0, 0.0, 0.0, 0.0, 0.0)), now_ns=0)
+    pose = one_eye(node, bad_fit(1, cx=960.0, cy=540.0, a=900.0, b=20.0, angle_deg=45.0))
+    assert not pose.tracked and pose.iris is not None
+    assert node.counters["rejected.degenerate"] == 1
+
+
+def test_repeated_rejections_log_sparingly(caplog: pytest.LogCaptureFixture) -> None:
+    node = PoseNode()
+    node.handle("camera_info", calibration(), now_ns=0)
+    with caplog.at_level(logging.WARNING, logger="irisnav.pose"):
+        for seq in range(250):
+            one_eye(node, bad_fit(seq, a=0.0, b=0.0))
+    assert node.counters["rejected.bad_ellipse"] == 250
+    assert len(caplog.records) == 3  # 1st, 100th, 200th
+
+
+def test_bad_sclera_is_ignored_and_counted() -> None:
+    node = PoseNode()
+    node.handle("camera_info", calibration(), now_ns=0)
+    msg = msgspec.structs.replace(fit_for(1, EYEBALL, gaze(20.0, 20.0)), sclera_center_px=(float("nan"), 3.0))
+    pose = one_eye(node, msg)
+    assert pose.tracked and pose.ambiguity == "none"
+    assert node.counters["rejected.bad_sclera"] == 1
+
+
+@pytest.mark.parametrize(
+    "calib",
+    [calibration(K=(1.0, 0.0, 0.0)), calibration(K=(0.0, 0, 959.5, 0, 1400.0, 539.5, 0, 0, 1)),
+     calibration(D=(0.1, 0.0, 0.0, 0.0), model="equidistant"), calibration(D=(0.1, 0.2, 0.3))],
+)
+def test_bad_calibration_is_rejected(calib: CameraCalibration) -> None:
+    node = PoseNode()
+    assert node.handle("camera_info", calib, now_ns=0) == []
+    assert node.counters["rejected.bad_calibration"] == 1
+    assert not one_eye(node, fit_for(1, EYEBALL, gaze(0.0, 20.0))).tracked
+    assert node.counters["untracked.no_calibration"] == 1
+
+
+def test_wrong_message_types_and_topics_are_counted() -> None:
+    node = PoseNode()
+    img = RawImage(header=Header(seq=1, stamp_ns=1), width=1, height=1, encoding="mono8", step=1,
+                   data=memoryview(b"\0"))
+    assert node.handle("iris", img, now_ns=0) == []
+    assert node.handle("camera_info", img, now_ns=0) == []
+    assert node.handle("regions", img, now_ns=0) == []
+    assert node.counters["rejected.wrong_type"] == 2 and node.counters["rejected.unknown_topic"] == 1
+
+
+def test_paper_method_is_selectable_and_close_for_a_centred_eye() -> None:
+    node = PoseNode(PoseConfig(method="paper"))
+    node.handle("camera_info", calibration(), now_ns=0)
+    n = gaze(-25.0, 30.0)
+    pose = one_eye(node, fit_for(1, np.array([0.0, 0.0, 110.45]), n))
+    assert pose.method == "paper" and pose.normal is not None
+    assert angle_between_deg(np.array(pose.normal), n) < 0.2  # measured 0.08 deg
+
+
+def test_distorted_calibration_undistorts_the_ellipse() -> None:
+    D = (-0.25, 0.08, 0.001, -0.0015, 0.0)
+    n, eyeball = gaze(-15.0, 20.0), np.array([30.0, 18.0, 110.0])
+    truth = fit_for(1, eyeball, n)
+    assert truth.iris is not None and truth.sclera_center_px is not None
+    # the distorted image of the rim and of the sclera centre, as a fit stage would see them
+    t = np.linspace(0, 2 * math.pi, 360, endpoint=False)
+    e = truth.iris
+    c, s = math.cos(math.radians(e.angle_deg)), math.sin(math.radians(e.angle_deg))
+    rim = np.column_stack([e.cx + c * e.a * np.cos(t) - s * e.b * np.sin(t),
+                           e.cy + s * e.a * np.cos(t) + c * e.b * np.sin(t)])
+    pts = np.vstack([rim, [truth.sclera_center_px]])
+    rays = np.column_stack([(pts[:, 0] - CAM.cx) / CAM.fx, (pts[:, 1] - CAM.cy) / CAM.fy, np.ones(len(pts))])
+    raw = np.asarray(cv2.projectPoints(rays, np.zeros(3), np.zeros(3), CAM.K, np.array(D))[0], dtype=np.float64)
+    raw = raw.reshape(-1, 2)
+    seen = conic_to_ellipse(fit_conic(raw[:-1]))
+    sclera = (float(raw[-1, 0]), float(raw[-1, 1]))
+    msg = msgspec.structs.replace(truth, iris=EllipseMsg(*seen), sclera_center_px=sclera)
+
+    plain = PoseNode(PoseConfig(undistort=False))
+    plain.handle("camera_info", calibration(D=D), now_ns=0)
+    fixed = PoseNode()
+    fixed.handle("camera_info", calibration(D=D), now_ns=0)
+    err_plain = angle_between_deg(np.array(one_eye(plain, msg).normal), n)
+    pose = one_eye(fixed, msg)
+    assert pose.normal is not None and pose.center_mm is not None and pose.ambiguity == "sclera"
+    err_fixed = angle_between_deg(np.array(pose.normal), n)
+    assert err_fixed < 0.2 < 3.0 < err_plain, (err_fixed, err_plain)
+    assert np.linalg.norm(np.array(pose.center_mm) - (eyeball + DEPTH * n)) < 0.2
+
+
+def test_jump_lowers_confidence_and_resets_the_filter() -> None:
+    node = PoseNode()
+    node.handle("camera_info", calibration(), now_ns=0)
+    n = gaze(10.0, 20.0)
+    for seq in range(3):
+        steady = one_eye(node, fit_for(seq, EYEBALL, n))
+    jumped = one_eye(node, fit_for(3, EYEBALL + np.array([12.0, 0.0, 0.0]), n))
+    assert jumped.tracked and jumped.center_mm is not None
+    assert np.linalg.norm(np.array(jumped.center_mm) - (EYEBALL + [12.0, 0.0, 0.0] + DEPTH * n)) < 1e-6
+    assert jumped.confidence < 0.01 < 0.8 < steady.confidence
+    assert node.counters["filter_reset"] == 2  # first frame and the jump
+
+
+def test_config_validation_names_the_field() -> None:
+    for bad, field in (({"iris_radius_mm": -1.0}, "iris_radius_mm"), ({"eyeball_radius_mm": 5.0}, "eyeball_radius_mm"),
+                       ({"method": "magic"}, "method"), ({"frontal_deg": float("nan")}, "frontal_deg"),
+                       ({"max_tilt_deg": 95.0}, "max_tilt_deg"), ({"filter_beta_center": -0.1}, "filter_beta_center")):
+        with pytest.raises(ValueError, match=field):
+            PoseConfig(**bad).validate()  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match=field):
+            PoseNode(PoseConfig(**bad))  # type: ignore[arg-type]
+    with pytest.raises(msgspec.ValidationError, match="unknown field"):
+        msgspec.convert({"iris_radius": 6.0}, PoseConfig)
+    assert msgspec.convert({"method": "paper", "iris_radius_mm": 6.0}, PoseConfig).iris_radius_mm == 6.0
+    PoseConfig().validate()
