@@ -15,13 +15,13 @@ from schemas.base import (
     encoding_of,
     registered,
 )
-from schemas.eye import EyePose
+from schemas.eye import EyePose, EyeTruth
 from schemas.image import CameraCalibration, CompressedImage, RawImage
 from schemas.vision import Box, Crop, EllipseMsg, IrisFit, Regions
 
 __all__ = [
     "ArmEnable", "ArmState", "ArmTarget", "Box", "CameraCalibration", "CompressedImage", "Crop",
-    "DecodeError", "EllipseMsg", "EyePose", "Header", "Health", "IrisFit", "Malformed", "Message",
+    "DecodeError", "EllipseMsg", "EyePose", "EyeTruth", "Header", "Health", "IrisFit", "Malformed", "Message",
     "Pose", "Quaternion", "RawImage", "Regions", "StageStamp", "UnknownVersion", "Vector3", "WrongType",
     "decode", "decode_any", "encode", "encoding_of", "registered",
 ]

@@ -47,3 +47,17 @@ class EyePose(Message, frozen=True, kw_only=True):
             check_unit("normal", self.normal)
         if not (math.isfinite(self.confidence) and 0.0 <= self.confidence <= 1.0):
             raise ValueError(f"confidence {self.confidence} is outside [0, 1]")
+
+
+@register
+class EyeTruth(Message, frozen=True, kw_only=True):
+    """Ground truth of a synthetic frame (published by capture's synthetic source only), in the same
+    frame and conventions as EyePose; ``iris`` is the exact limbus ellipse."""
+
+    SCHEMA = "EyeTruth"
+    iris: EllipseMsg
+    iris_center_px: tuple[float, float]
+    center_mm: Vec3
+    normal: Vec3
+    eyeball_center_mm: Vec3
+    iris_radius_mm: float

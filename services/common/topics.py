@@ -1,6 +1,6 @@
 """Key names: the one module that builds Zenoh keys (design.md §2).
 
-``irisnav/<cell>/<camera>/{image,camera_info,regions,iris,eye}``,
+``irisnav/<cell>/<camera>/{image,camera_info,regions,iris,eye,truth}`` (truth: synthetic source only),
 ``irisnav/<cell>/arm/{target,state,enable}``, ``irisnav/<cell>/alive/<service>`` and
 ``irisnav/<cell>/health/<service>``.
 """
@@ -17,6 +17,7 @@ from schemas import (
     CameraCalibration,
     CompressedImage,
     EyePose,
+    EyeTruth,
     Health,
     IrisFit,
     Message,
@@ -25,7 +26,7 @@ from schemas import (
 )
 
 ROOT = "irisnav"
-CAMERA_TOPICS = ("image", "camera_info", "regions", "iris", "eye")
+CAMERA_TOPICS = ("image", "camera_info", "regions", "iris", "eye", "truth")
 ARM_TOPICS = ("arm/target", "arm/state", "arm/enable")
 
 #: which message types may arrive on each topic; anything else is rejected as ``wrong_type``
@@ -35,6 +36,7 @@ TOPIC_TYPES: dict[str, tuple[type[Message], ...]] = {
     "regions": (Regions,),
     "iris": (IrisFit,),
     "eye": (EyePose,),
+    "truth": (EyeTruth,),
     "arm/target": (ArmTarget,),
     "arm/state": (ArmState,),
     "arm/enable": (ArmEnable,),
@@ -76,6 +78,9 @@ class Keys:
 
     def health(self, service: str) -> str:
         return f"{ROOT}/{self.cell}/health/{check_name('service', service)}"
+
+    def health_all(self) -> str:
+        return f"{ROOT}/{self.cell}/health/*"
 
     def everything(self) -> str:
         return f"{ROOT}/{self.cell}/**"

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from schemas import (
-    ArmEnable, ArmState, ArmTarget, Box, CameraCalibration, CompressedImage, Crop, EllipseMsg, EyePose, Header,
+    ArmEnable, ArmState, ArmTarget, Box, CameraCalibration, CompressedImage, Crop, EllipseMsg, EyePose, EyeTruth, Header,
     Health, IrisFit, Message, Pose, Quaternion, RawImage, Regions, StageStamp, Vector3, encode,
 )
 
@@ -30,6 +30,9 @@ def samples() -> dict[str, Message]:
         "EyePose": EyePose(header=HEADER, tracked=True, center_mm=(0.5, -0.25, 100.0), normal=(0.0, 0.0, -1.0),
                            eyeball_center_mm=(0.5, -0.25, 110.45), confidence=0.9,
                            iris=EllipseMsg(960.25, 540.5, 82.5, 71.25, 12.5), ambiguity="sclera"),
+        "EyeTruth": EyeTruth(header=HEADER, iris=EllipseMsg(960.25, 540.5, 82.5, 71.25, 12.5),
+                             iris_center_px=(960.0, 540.0), center_mm=(0.5, -0.25, 100.0), normal=(0.0, 0.0, -1.0),
+                             eyeball_center_mm=(0.5, -0.25, 110.45), iris_radius_mm=5.9),
         "ArmTarget": ArmTarget(header=HEADER, tcp=POSE, source_seq=41),
         "ArmState": ArmState(header=HEADER, mode="tracking", tcp=POSE, target=POSE, enabled=True, connected=True,
                              distance_mm=210.0, error_deg=0.5),

@@ -1,0 +1,126 @@
+"""``irisnav demo GRAPH``: run a graph for a bounded time with the recorder writing ``--rrd`` /
+``--mcap``, and print a summary: frames, tracking rate, accuracy against the synthetic truth,
+latency, skipped frames and what was written."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from irisnav.bench.stats import pct
+from irisnav.launcher import Supervisor, load_graph
+from schemas import ArmState, DecodeError, EyePose, EyeTruth, Health, Message, decode_any
+from services.common.bus import zenoh_config
+from services.common.errors import BadInput
+from services.common.geometry import angle_between_deg
+from services.common.run import setup_logging
+from services.common.topics import Keys
+
+log = logging.getLogger("irisnav.demo")
+
+
+class Summary:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.eyes: dict[int, EyePose] = {}
+        self.truth: dict[int, EyeTruth] = {}
+        self.arm: list[ArmState] = []
+        self.health: dict[str, Health] = {}
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            msg: Message = decode_any(sample.payload.to_bytes(), str(sample.encoding))
+        except DecodeError:
+            return
+        with self.lock:
+            if isinstance(msg, EyePose):
+                self.eyes[msg.header.seq] = msg
+            elif isinstance(msg, EyeTruth):
+                self.truth[msg.header.seq] = msg
+            elif isinstance(msg, ArmState):
+                self.arm.append(msg)
+            elif isinstance(msg, Health):
+                self.health[msg.service] = msg
+
+    def report(self) -> str:
+        with self.lock:
+            eyes, truth, arm, health = dict(self.eyes), dict(self.truth), list(self.arm), dict(self.health)
+        frames = health.get("capture").counters.get("frames", 0) if "capture" in health else len(truth)
+        tracked = [e for e in eyes.values() if e.tracked]
+        lines = ["", "irisnav demo summary", "--------------------",
+                 f"frames captured      {frames}",
+                 f"eye poses            {len(eyes)} ({len(tracked)} tracked, "
+                 f"{100.0 * len(tracked) / max(1, len(eyes)):.1f} %)"]
+        both = [(e, truth[s]) for s, e in eyes.items() if s in truth and e.tracked and e.iris is not None]
+        if both:
+            c_err = [float(np.hypot(e.iris.cx - t.iris.cx, e.iris.cy - t.iris.cy)) for e, t in both  # type: ignore[union-attr]
+                     if e.iris is not None]
+            g_err = [angle_between_deg(np.array(e.normal), np.array(t.normal)) for e, t in both if e.normal]
+            p_err = [float(np.linalg.norm(np.subtract(e.center_mm, t.center_mm))) for e, t in both if e.center_mm]
+            lines += [f"iris centre error    mean {np.mean(c_err):.3f} px, p95 {np.percentile(c_err, 95):.3f} px",
+                      f"gaze error           mean {np.mean(g_err):.3f} deg, max {np.max(g_err):.3f} deg",
+                      f"3D centre error      mean {np.mean(p_err):.3f} mm"]
+        lat = [(e.header.trace[-1].out_ns - e.header.trace[0].in_ns) / 1e6 for e in eyes.values()
+               if len(e.header.trace) >= 2]
+        if lat:
+            p = pct(lat, 50, 95, 99)
+            lines.append(f"latency capture->eye p50 {p['p50']:.1f} ms, p95 {p['p95']:.1f} ms, p99 {p['p99']:.1f} ms")
+        skipped = {name: sum(v for k, v in h.counters.items() if k.startswith("skipped."))
+                   for name, h in health.items()}
+        lines.append("skipped frames       " + (", ".join(f"{k} {v}" for k, v in sorted(skipped.items())) or "-"))
+        if arm:
+            last = arm[-1]
+            lines.append(f"arm                  mode {last.mode}, limit {last.limit or '-'}, distance "
+                         f"{last.distance_mm if last.distance_mm is not None else float('nan'):.1f} mm, error "
+                         f"{last.error_deg if last.error_deg is not None else float('nan'):.2f} deg")
+        return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="irisnav demo", description=__doc__)
+    p.add_argument("graph", nargs="?", default="deploy/local.toml")
+    p.add_argument("--duration", type=float, default=20.0)
+    p.add_argument("--rrd", default="demo.rrd")
+    p.add_argument("--mcap", default="demo.mcap")
+    p.add_argument("--log-dir", default=".cache/demo-logs")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging("demo", args.verbose)
+    try:
+        graph = load_graph(args.graph)
+    except BadInput as exc:
+        log.error("%s", exc)
+        return 2
+    for proc in graph.process:
+        if proc.name == "recorder":
+            proc.args += ["--rrd", args.rrd, "--mcap", args.mcap]
+    sup = Supervisor(graph, Path(args.log_dir))
+    signal.signal(signal.SIGINT, lambda *_: sup.stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: sup.stop.set())
+    summary = Summary()
+    keys = Keys(graph.cell, graph.camera)
+    log.info("running %s for %.0f s (process logs in %s)", args.graph, args.duration, args.log_dir)
+    with zenoh.open(zenoh_config("peer", [graph.router], [])) as session:
+        subs = [session.declare_subscriber(k, summary.on_sample) for k in (
+            keys.topic("eye"), keys.topic("truth"), keys.topic("arm/state"), keys.health_all())]
+        rc = sup.run(args.duration)
+        for sub in subs:
+            sub.undeclare()
+    print(summary.report())
+    for path in (args.rrd, args.mcap):
+        p = Path(path)
+        print(f"wrote {path:<16} {p.stat().st_size / 1e6:.1f} MB" if p.exists() else f"missing {path}")
+    if Path(args.rrd).exists():
+        print(f"open it with: rerun {args.rrd}")
+    return rc

@@ -1,0 +1,98 @@
+"""arm: keep the camera on the eye's gaze axis at the stand-off distance, with a UR robot
+(ur_rtde) or the simulated UR5e. No motion without an explicit enable on arm/enable; every
+command is bounded in speed, acceleration, workspace, jump size and data age.
+``python -m services.arm --backend sim|ur [--host HOST]``"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+
+from schemas import DecodeError
+from services.arm.backend import ArmBackend, ArmConnectError, apply_commands
+from services.arm.config import ArmConfig
+from services.arm.node import ArmNode
+from services.common.bus import decode_for_topic
+from services.common.errors import BadInput
+from services.common.run import Service, open_service, publish_traced, service_main
+from services.common.stage import stage_parser, stage_settings
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = stage_parser("python -m services.arm", __doc__)
+    p.add_argument("--backend", choices=["sim", "ur"], help="robot backend (default sim)")
+    p.add_argument("--host", help="UR controller address (backend ur)")
+    p.add_argument("--standoff-mm", dest="standoff_mm", type=float, help="camera-to-eye distance to hold")
+    return p
+
+
+def make_backend(cfg: ArmConfig) -> ArmBackend:
+    if cfg.backend == "ur":
+        from services.arm.ur import UrBackend
+
+        return UrBackend(cfg)
+    from services.arm.sim import SimUR5e
+
+    return SimUR5e(dt_s=1.0 / cfg.control_rate_hz, clock=time.monotonic)
+
+
+def control_loop(svc: Service, node: ArmNode, backend: ArmBackend, rate_hz: float) -> None:
+    period = 1.0 / rate_hz
+    next_t = time.monotonic()
+    while not svc.stop.is_set():
+        next_t += period
+        urgent = False
+        while (wait := next_t - time.monotonic()) > 0 and not urgent:
+            item = svc.inbox.get(timeout=wait)
+            if item is None:
+                break
+            try:
+                msg = decode_for_topic(item)
+            except DecodeError as exc:
+                svc.counters[f"rejected.{exc.reason}"] += 1
+                svc.log.warning("rejected message on %s: %s", item.topic, exc)
+                continue
+            publish_traced(svc, "arm", node.handle(item.topic, msg, time.time_ns()), item.arrival_ns)
+            urgent = item.topic == "arm/enable"  # an e-stop or disable acts at once, not next tick
+        if next_t < time.monotonic() - 5 * period:
+            next_t = time.monotonic()  # fell behind (e.g. the machine was busy): do not burst
+        tick = node.tick(time.time_ns(), backend.state())
+        result = apply_commands(backend, tick.commands)
+        if result.refused:
+            svc.counters["command_refused"] += len(result.refused)
+            svc.log.debug("backend refused: %s", "; ".join(result.refused))
+        publish_traced(svc, "arm", tick.messages, None)
+        svc.maybe_report_health(node.counters)
+
+
+def body(args: argparse.Namespace) -> int:
+    cfg = stage_settings(ArmConfig, args, "arm", {"backend": args.backend, "host": args.host,
+                                                  "standoff_mm": args.standoff_mm})
+    try:
+        node = ArmNode(cfg)
+    except ValueError as exc:
+        raise BadInput(f"arm settings: {exc}") from None
+    backend = make_backend(cfg)
+    with open_service("arm", args) as svc:
+        svc.subscribe("eye", "latest")
+        svc.subscribe("arm/enable", "queue")
+        svc.ready()
+        try:
+            backend.connect(cfg.connect_timeout_s)
+        except ArmConnectError as exc:
+            svc.log.error("cannot connect to the robot (%s); holding still and retrying", exc)
+        try:
+            control_loop(svc, node, backend, cfg.control_rate_hz)
+        finally:
+            backend.stop()
+            backend.close()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return service_main("arm", body, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

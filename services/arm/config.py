@@ -1,0 +1,130 @@
+"""Arm settings: every safety limit, the hand-eye transform, the backend. Units in the names."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import msgspec
+import numpy as np
+
+from services.arm.core import FloatArray, transform_from_xyz_rpy
+
+Vec3 = tuple[float, float, float]
+
+
+class ArmConfigError(ValueError):
+    """A setting is invalid; the message starts with the setting's name."""
+
+
+class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    # controller
+    standoff_mm: float = 210.0
+    mode: Literal["servo", "step"] = "servo"
+    control_rate_hz: float = 125.0
+    smoothing_tau_s: float = 0.08
+    state_rate_hz: float = 25.0
+    base_frame: str = "base"
+    # speed / acceleration limits of the TCP
+    v_max_mm_s: float = 50.0
+    w_max_deg_s: float = 20.0
+    a_max_mm_s2: float = 100.0
+    alpha_max_deg_s2: float = 40.0
+    # pose freshness and quality
+    stale_ms: float = 150.0
+    min_confidence: float = 0.5
+    max_gaze_angle_deg: float = 60.0
+    min_eye_distance_mm: float = 120.0
+    max_eye_distance_mm: float = 450.0
+    # geometry limits
+    workspace_min_mm: Vec3 = (-700.0, -700.0, -100.0)
+    workspace_max_mm: Vec3 = (700.0, 700.0, 900.0)
+    max_jump_mm: float = 25.0
+    max_jump_deg: float = 10.0
+    step_min_mm: float = 1.0
+    step_min_deg: float = 0.5
+    # hand-eye: TCP -> camera, as xyz (mm) + fixed-axis roll/pitch/yaw (deg), or a 4x4 row-major
+    hand_eye_xyz_mm: Vec3 = (0.0, 0.0, 0.0)
+    hand_eye_rpy_deg: Vec3 = (0.0, 0.0, 0.0)
+    hand_eye_matrix: tuple[tuple[float, float, float, float], ...] | None = None
+    # backend
+    backend: Literal["sim", "ur"] = "sim"
+    host: str = "127.0.0.1"
+    connect_timeout_s: float = 3.0
+    call_timeout_s: float = 0.5
+    reconnect_initial_s: float = 0.5
+    reconnect_max_s: float = 10.0
+    rtde_frequency_hz: float = 125.0
+    robot_state_stale_ms: float = 100.0
+    servo_lookahead_s: float = 0.1
+    servo_gain: float = 300.0
+    stop_decel_mm_s2: float = 500.0
+
+    def validate(self) -> None:
+        """Raise ArmConfigError naming the first bad setting."""
+        for name in ("standoff_mm", "control_rate_hz", "state_rate_hz", "v_max_mm_s", "w_max_deg_s",
+                     "a_max_mm_s2", "alpha_max_deg_s2", "stale_ms", "min_eye_distance_mm", "max_jump_mm",
+                     "max_jump_deg", "connect_timeout_s", "call_timeout_s", "reconnect_initial_s",
+                     "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2"):
+            _positive(name, getattr(self, name))
+        for name in ("smoothing_tau_s", "step_min_mm", "step_min_deg"):
+            _non_negative(name, getattr(self, name))
+        _in_range("min_confidence", self.min_confidence, 0.0, 1.0)
+        _in_range("max_gaze_angle_deg", self.max_gaze_angle_deg, 0.0, 90.0)
+        _in_range("servo_lookahead_s", self.servo_lookahead_s, 0.03, 0.2)
+        _in_range("servo_gain", self.servo_gain, 100.0, 2000.0)
+        _in_range("rtde_frequency_hz", self.rtde_frequency_hz, 1.0, 500.0)
+        if self.max_eye_distance_mm <= self.min_eye_distance_mm:
+            raise ArmConfigError(f"max_eye_distance_mm={self.max_eye_distance_mm} must exceed "
+                                 f"min_eye_distance_mm={self.min_eye_distance_mm}")
+        if not self.min_eye_distance_mm <= self.standoff_mm <= self.max_eye_distance_mm:
+            raise ArmConfigError(f"standoff_mm={self.standoff_mm} is outside "
+                                 f"[min_eye_distance_mm, max_eye_distance_mm]")
+        if self.reconnect_max_s < self.reconnect_initial_s:
+            raise ArmConfigError(f"reconnect_max_s={self.reconnect_max_s} is below reconnect_initial_s")
+        for name in ("workspace_min_mm", "workspace_max_mm", "hand_eye_xyz_mm", "hand_eye_rpy_deg"):
+            _finite_vec(name, getattr(self, name))
+        if any(lo >= hi for lo, hi in zip(self.workspace_min_mm, self.workspace_max_mm, strict=True)):
+            raise ArmConfigError(f"workspace_min_mm={self.workspace_min_mm} is not below "
+                                 f"workspace_max_mm={self.workspace_max_mm} on every axis")
+        if self.hand_eye_matrix is not None:
+            _check_rigid("hand_eye_matrix", self.hand_eye_matrix)
+        if not self.host.strip():
+            raise ArmConfigError("host is empty")
+
+    def hand_eye(self) -> FloatArray:
+        """T_tcp_cam, the camera pose in the TCP frame (mm)."""
+        if self.hand_eye_matrix is not None:
+            return np.array(self.hand_eye_matrix, dtype=np.float64)
+        rpy = tuple(math.radians(a) for a in self.hand_eye_rpy_deg)
+        return transform_from_xyz_rpy(self.hand_eye_xyz_mm, (rpy[0], rpy[1], rpy[2]))
+
+
+def _positive(name: str, v: float) -> None:
+    if not (math.isfinite(v) and v > 0):
+        raise ArmConfigError(f"{name}={v} must be a positive finite number")
+
+
+def _non_negative(name: str, v: float) -> None:
+    if not (math.isfinite(v) and v >= 0):
+        raise ArmConfigError(f"{name}={v} must be a non-negative finite number")
+
+
+def _in_range(name: str, v: float, lo: float, hi: float) -> None:
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ArmConfigError(f"{name}={v} is outside [{lo}, {hi}]")
+
+
+def _finite_vec(name: str, v: Vec3) -> None:
+    if not all(math.isfinite(x) for x in v):
+        raise ArmConfigError(f"{name}={v} has a non-finite value")
+
+
+def _check_rigid(name: str, rows: tuple[tuple[float, float, float, float], ...]) -> None:
+    M = np.array(rows, dtype=np.float64)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        raise ArmConfigError(f"{name} must be a finite 4x4 matrix")
+    R = M[:3, :3]
+    if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
+            and np.allclose(M[3], [0, 0, 0, 1])):
+        raise ArmConfigError(f"{name} is not a rigid transform (rotation orthonormal, last row 0 0 0 1)")
