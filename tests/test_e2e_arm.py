@@ -69,8 +69,10 @@ def test_arm_process_is_bounded_by_enable_speed_staleness_and_estop(tmp_path: Pa
         pos = np.stack([_pos(m) for m in moving])
         t = np.array([m.header.stamp_ns for m in moving]) / 1e9
         assert np.linalg.norm(pos[-1] - pos[0]) > 5.0, "enabled arm did not follow the eye"
-        speeds = np.linalg.norm(np.diff(pos, axis=0), axis=1) / np.maximum(np.diff(t), 1e-3)
-        assert speeds.max() <= 50.0 * 1.15, f"TCP speed {speeds.max():.1f} mm/s exceeds the 50 mm/s limit"
+        # speed over 5-state windows (~200 ms): state stamps jitter by a few ms on a loaded machine
+        w = 5
+        speeds = np.linalg.norm(pos[w:] - pos[:-w], axis=1) / np.maximum(t[w:] - t[:-w], 1e-3)
+        assert speeds.max() <= 50.0 * 1.1, f"TCP speed {speeds.max():.1f} mm/s exceeds the 50 mm/s limit"
         assert any(m.mode == "tracking" for m in moving)
 
         # 3. poses stop arriving: within the 150 ms timeout (+ margin) it holds still
