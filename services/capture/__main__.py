@@ -12,6 +12,7 @@ from schemas import CameraCalibration, EyePose, IrisFit, Regions
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
 from services.capture.sources import Source, open_source
+from services.capture.synthetic import truth_message
 from services.common.bus import add_bus_args, decode_for_topic
 from services.common.calibration import CalibrationError, parse_calibration
 from services.common.errors import BadInput
@@ -93,7 +94,11 @@ def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) 
             break
         wall = time.time_ns()
         stamp = wall if cfg.stamp == "wall" else round(node.seq * 1e9 / media_rate)
-        publish_traced(svc, "capture", node.frame(frame, stamp), wall)
+        outs = node.frame(frame, stamp)
+        truth = getattr(source, "last_truth", None)
+        if truth is not None:
+            outs.append(("truth", truth_message(truth, outs[-1][1].header)))
+        publish_traced(svc, "capture", outs, wall)
         if cfg.ack and not _wait_ack(svc, node.seq - 1, cfg.ack_timeout_s):
             svc.counters["ack_timeout"] += 1
             svc.log.warning("no ack for frame %d within %.1f s", node.seq - 1, cfg.ack_timeout_s)

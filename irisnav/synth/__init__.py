@@ -1,0 +1,52 @@
+"""Synthetic eye renderer: pure, deterministic, with exact analytic ground truth.
+
+- :func:`render` (camera, camera pose, eye in the world, appearance, rng) -> (BGR image, :class:`Truth`);
+- :func:`get_scene` / :data:`SCENES`: the named scenes (the paper's protocols and robustness tests);
+  ``scene.spec(i)`` gives a frame's inputs (swap its ``T_cam_world`` for closed-loop simulation),
+  ``scene.render(i)`` the frame;
+- :func:`write_scene`: ``SCENE.mp4``, ``SCENE.camera.yaml``, ``SCENE.truth.jsonl`` (``irisnav render``);
+- :func:`random_training_sample`: domain-randomized detector training images with iris/sclera boxes.
+"""
+
+from irisnav.synth.appearance import Appearance, Bar, Disc, Lids, Light, Look, ShadowBand, Textures, ideal_appearance
+from irisnav.synth.errors import SynthError
+from irisnav.synth.model import EyeState, look_at, make_pose, rot_x, rot_y, rot_z
+from irisnav.synth.render import render
+from irisnav.synth.scenes import SCENES, FrameSpec, Scene, camera_for, get_scene
+from irisnav.synth.textures import make_textures
+from irisnav.synth.training import box_to_yolo, random_training_sample
+from irisnav.synth.truth import Box, Truth
+from irisnav.synth.video import ScenePaths, camera_yaml, write_scene
+
+__all__ = [
+    "SCENES",
+    "Appearance",
+    "Bar",
+    "Box",
+    "Disc",
+    "EyeState",
+    "FrameSpec",
+    "Light",
+    "Lids",
+    "Look",
+    "Scene",
+    "ScenePaths",
+    "ShadowBand",
+    "SynthError",
+    "Textures",
+    "Truth",
+    "box_to_yolo",
+    "camera_for",
+    "camera_yaml",
+    "get_scene",
+    "ideal_appearance",
+    "look_at",
+    "make_pose",
+    "make_textures",
+    "random_training_sample",
+    "render",
+    "rot_x",
+    "rot_y",
+    "rot_z",
+    "write_scene",
+]

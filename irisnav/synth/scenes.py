@@ -1,0 +1,295 @@
+"""Named, deterministic scenes: frame index -> camera, camera pose, eye pose and appearance.
+
+Every scene has a static camera at the world origin (world frame = camera frame) and an eye turned by a scenario.
+For closed-loop simulation take a frame's :class:`FrameSpec` from :meth:`Scene.spec`, replace its ``T_cam_world``
+with the simulated arm's camera pose and call :func:`irisnav.synth.render.render` with it.
+
+The paper's experiments (1920x1080 at about 100 mm, 640x360 at about 50 mm, the eye model turning -30 to +30
+degrees about the camera's y axis over 300 frames at 30 Hz, and the same after a 30 degree turn about x) are
+``paper1080``, ``paper360`` and ``tilt1080``: a full model eyeball lying on a blue surgical drape (the paper used an
+eye model, so no eyelids), lit from above the camera, with a mild lighting drift and a soft shadow crossing it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+from irisnav.synth.appearance import (
+    BACKDROP_COLORS,
+    IRIS_COLORS,
+    Appearance,
+    Bar,
+    Disc,
+    Lids,
+    Light,
+    Look,
+    ShadowBand,
+    Textures,
+)
+from irisnav.synth.errors import SynthError
+from irisnav.synth.model import (
+    DEFAULT_EYEBALL_RADIUS_MM,
+    DEFAULT_IRIS_RADIUS_MM,
+    EyeState,
+    rot_x,
+    rot_y,
+    rotation_between,
+)
+from irisnav.synth.render import render
+from irisnav.synth.textures import make_textures
+from irisnav.synth.truth import Truth
+from services.common.geometry import Intrinsics
+
+F64 = NDArray[np.float64]
+
+FPS = 30.0
+PAPER_FRAMES = 300
+FX_1080 = 1400.0  # focal length (px) of the 1920x1080 camera; other sizes keep its horizontal field of view
+LIMBUS_DEPTH_MM = math.sqrt(DEFAULT_EYEBALL_RADIUS_MM**2 - DEFAULT_IRIS_RADIUS_MM**2)
+FACING = np.array([0.0, 0.0, -1.0])
+OVERHEAD_LIGHT = Light(direction=(0.1, -0.5, -1.0), intensity=0.65, specular=230.0, spec_width=0.03)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameSpec:
+    """Everything :func:`render` needs for one frame, except the noise rng."""
+
+    camera: Intrinsics
+    T_cam_world: F64
+    eye: EyeState
+    appearance: Appearance
+
+
+def camera_for(width: int, height: int) -> Intrinsics:
+    """An ideal camera of this size with the horizontal field of view of ``FX_1080`` at 1920 px (~69 degrees)."""
+    f = FX_1080 * width / 1920.0
+    return Intrinsics(width=width, height=height, fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A scene: ``gaze(t)``, ``appearance(textures, t, camera)`` for ``t`` in [0, 1] over the frames."""
+
+    name: str
+    description: str
+    camera: Intrinsics
+    eyeball_center_mm: tuple[float, float, float]
+    gaze: Callable[[float], F64]
+    look: Look
+    appearance: Callable[[Textures, float, Intrinsics], Appearance]
+    frames: int = PAPER_FRAMES
+    fps: float = FPS
+    seed: int = 0
+    pupil_radius_mm: Callable[[float], float] = field(default=lambda t: 2.0)
+
+    @cached_property
+    def textures(self) -> Textures:
+        return make_textures(self.look, np.random.default_rng([self.seed, 0x7E47]))
+
+    def time(self, i: int, frames: int | None = None) -> float:
+        """The scenario time ``t`` in [0, 1] of frame ``i`` (0 at the first frame, 1 at the last)."""
+        n = self.frames if frames is None else frames
+        if n < 1:
+            raise SynthError(f"frames must be >= 1, got {n}")
+        if not (0 <= i < n):
+            raise SynthError(f"frame index {i} is outside 0..{n - 1}")
+        return i / (n - 1) if n > 1 else 0.5
+
+    def spec(self, i: int, frames: int | None = None) -> FrameSpec:
+        t = self.time(i, frames)
+        eye = EyeState(
+            eyeball_center_mm=np.asarray(self.eyeball_center_mm, dtype=np.float64),
+            gaze=self.gaze(t),
+            pupil_radius_mm=self.pupil_radius_mm(t),
+        )
+        return FrameSpec(self.camera, np.eye(4), eye, self.appearance(self.textures, t, self.camera))
+
+    def frame_rng(self, i: int) -> np.random.Generator:
+        """The noise generator of frame ``i`` (independent of the other frames, so frames render in any order)."""
+        return np.random.default_rng([self.seed, i])
+
+    def render(self, i: int, frames: int | None = None) -> tuple[NDArray[np.uint8], Truth]:
+        s = self.spec(i, frames)
+        return render(s.camera, s.T_cam_world, s.eye, s.appearance, self.frame_rng(i), frame=i)
+
+
+# ------------------------------------------------------------------------------------------------- scenarios
+
+
+def yaw_sweep(tilt_x_deg: float = 0.0, half_range_deg: float = 30.0) -> Callable[[float], F64]:
+    """Gaze ``R_y(angle) R_x(tilt) (0, 0, -1)`` with ``angle`` going linearly from -range to +range."""
+
+    def gaze(t: float) -> F64:
+        return rot_y(-half_range_deg + 2.0 * half_range_deg * t) @ rot_x(tilt_x_deg) @ FACING
+
+    return gaze
+
+
+def pitch_sweep(half_range_deg: float = 30.0) -> Callable[[float], F64]:
+    """Gaze ``R_x(angle) (0, 0, -1)`` with ``angle`` going linearly from -range to +range."""
+
+    def gaze(t: float) -> F64:
+        return rot_x(-half_range_deg + 2.0 * half_range_deg * t) @ FACING
+
+    return gaze
+
+
+def yaw_angle_deg(t: float, half_range_deg: float = 30.0) -> float:
+    """The turn about the camera's y axis of :func:`yaw_sweep` at time ``t``."""
+    return -half_range_deg + 2.0 * half_range_deg * t
+
+
+def figure_eight(center: F64, yaw_deg: float, pitch_deg: float) -> Callable[[float], F64]:
+    """Gaze turning in a figure of eight around the direction from the eye to the camera."""
+    towards = -center / np.linalg.norm(center)
+    base = rotation_between(FACING, towards)
+
+    def gaze(t: float) -> F64:
+        yaw = yaw_deg * math.sin(2.0 * math.pi * t)
+        pitch = pitch_deg * math.sin(4.0 * math.pi * t)
+        return base @ rot_y(yaw) @ rot_x(pitch) @ FACING
+
+    return gaze
+
+
+def paper_lighting(textures: Textures, t: float, camera: Intrinsics, **overrides: object) -> Appearance:
+    """The paper's conditions: a mild drift of the light level and a soft shadow crossing the eye once."""
+    scale = camera.width / 1920.0
+    shadow = ShadowBand(angle_deg=10.0, offset_px=(-700.0 + 1400.0 * t) * scale, width_px=160.0 * scale,
+                        softness_px=70.0 * scale, depth=0.35)
+    base = Appearance(
+        textures=textures,
+        lights=(OVERHEAD_LIGHT,),
+        level=1.0 + 0.12 * math.sin(2.0 * math.pi * (1.3 * t + 0.1)),
+        shadows=(shadow,),
+        noise_sigma=1.5,
+    )
+    return replace(base, **overrides)  # type: ignore[arg-type]
+
+
+def _strong_shadow(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    s = camera.width / 1920.0
+    sweep = math.sin(2.0 * math.pi * t)  # sweeps across the eye and back
+    bands = (
+        ShadowBand(angle_deg=-20.0, offset_px=520.0 * s * sweep, width_px=220.0 * s, softness_px=22.0 * s, depth=0.75),
+    )
+    return paper_lighting(textures, t, camera, shadows=bands, level=0.9 + 0.25 * math.sin(2.0 * math.pi * 2.0 * t))
+
+
+def _distractors(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    s = camera.width / 1280.0
+    cx, cy = camera.cx, camera.cy
+    discs = (
+        Disc((cx - 330.0 * s, cy + 40.0 * s), 52.0 * s, (22.0, 22.0, 26.0)),
+        Disc((cx + 360.0 * s, cy - 120.0 * s), 38.0 * s, (30.0, 26.0, 24.0)),
+        Disc((cx + 300.0 * s, cy + 190.0 * s), 70.0 * s, (18.0, 20.0, 30.0)),
+    )
+    wobble = 25.0 * s * math.sin(2.0 * math.pi * t)
+    bars = (
+        Bar((cx - 420.0 * s, cy - 260.0 * s), (cx - 40.0 * s + wobble, cy - 118.0 * s), 13.0 * s, (50.0, 50.0, 55.0)),
+        Bar((cx + 450.0 * s, cy + 330.0 * s), (cx + 60.0 * s, cy + 122.0 * s - wobble), 10.0 * s, (38.0, 40.0, 42.0)),
+    )
+    return paper_lighting(textures, t, camera, discs=discs, bars=bars)
+
+
+def _eyelids(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    lids = Lids(half_width_deg=50.0, upper_deg=21.0, lower_deg=19.0, tilt_deg=4.0)
+    return paper_lighting(textures, t, camera, lids=lids, backdrop_depth_mm=4.0)
+
+
+def _dark_iris(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    return paper_lighting(textures, t, camera, level=0.55 + 0.08 * math.sin(2.0 * math.pi * t), noise_sigma=2.5,
+                          blur_sigma_px=0.6)
+
+
+def _offcentre(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    return paper_lighting(textures, t, camera, blur_sigma_px=0.5)
+
+
+def _eyeball_at(distance_mm: float) -> tuple[float, float, float]:
+    """Eyeball centre on the optical axis, with the iris ``distance_mm`` from the camera when facing it."""
+    return (0.0, 0.0, distance_mm + LIMBUS_DEPTH_MM)
+
+
+PAPER_LOOK = Look()
+OFFCENTRE_CENTER = np.array([38.0, -22.0, 125.0])
+
+
+def _paper1080() -> Scene:
+    return Scene("paper1080", "paper protocol, 1920x1080, iris ~100 mm away, eye turning -30..+30 deg about y",
+                 camera_for(1920, 1080), _eyeball_at(100.0), yaw_sweep(), PAPER_LOOK, paper_lighting, seed=1080)
+
+
+def _paper360() -> Scene:
+    return Scene("paper360", "paper protocol, 640x360, iris ~50 mm away, eye turning -30..+30 deg about y",
+                 camera_for(640, 360), _eyeball_at(50.0), yaw_sweep(), PAPER_LOOK, paper_lighting, seed=360)
+
+
+def _tilt1080() -> Scene:
+    return Scene("tilt1080", "as paper1080 after a 30 deg turn about the camera x axis (the paper's 3D table)",
+                 camera_for(1920, 1080), _eyeball_at(100.0), yaw_sweep(tilt_x_deg=30.0), PAPER_LOOK, paper_lighting,
+                 seed=1081)
+
+
+def _shadow1080() -> Scene:
+    return Scene("shadow1080", "strong, sharp-edged dark shadow band sweeping across the eye and back",
+                 camera_for(1920, 1080), _eyeball_at(100.0), yaw_sweep(), PAPER_LOOK, _strong_shadow, seed=1082)
+
+
+def _distractors720() -> Scene:
+    look = Look(backdrop="drape", backdrop_color=BACKDROP_COLORS["drape_green"])
+    return Scene("distractors720", "1280x720, dark discs and instrument bars around and over the eyeball",
+                 camera_for(1280, 720), _eyeball_at(80.0), yaw_sweep(), look, _distractors, seed=720)
+
+
+def _eyelids720() -> Scene:
+    look = Look(iris_color=IRIS_COLORS["hazel"], backdrop="skin", backdrop_color=BACKDROP_COLORS["skin_medium"])
+    return Scene("eyelids720", "1280x720, eyelids covering the top and bottom of the limbus, skin around",
+                 camera_for(1280, 720), _eyeball_at(80.0), yaw_sweep(), look, _eyelids, seed=721)
+
+
+def _offcentre1080() -> Scene:
+    return Scene("offcentre1080", "1920x1080, eye off the optical axis, gaze in a figure of eight up to 40 deg",
+                 camera_for(1920, 1080), tuple(OFFCENTRE_CENTER.tolist()),  # type: ignore[arg-type]
+                 figure_eight(OFFCENTRE_CENTER, 36.0, 18.0), Look(iris_color=IRIS_COLORS["blue"]), _offcentre,
+                 seed=1083)
+
+
+def _darkiris720() -> Scene:
+    look = Look(iris_color=(12.0, 15.0, 22.0), iris_contrast=0.25, collarette=0.1, limbal_ring=0.3)
+    return Scene("darkiris720", "1280x720, a very dark iris (hardly darker than the pupil) in dim, noisy light",
+                 camera_for(1280, 720), _eyeball_at(80.0), yaw_sweep(), look, _dark_iris, seed=722,
+                 pupil_radius_mm=lambda t: 2.4 + 0.6 * math.sin(2.0 * math.pi * t))
+
+
+def _arm1080() -> Scene:
+    return Scene("arm1080", "closed loop: eye turning -30..+30 deg about the world x axis, camera starting 209 mm "
+                 "from the iris (the arm simulator replaces T_cam_world)", camera_for(1920, 1080), _eyeball_at(209.0),
+                 pitch_sweep(), PAPER_LOOK, paper_lighting, seed=1084)
+
+
+#: every named scene; values build a fresh :class:`Scene` (textures are made on first use)
+SCENES: dict[str, Callable[[], Scene]] = {
+    "paper1080": _paper1080,
+    "paper360": _paper360,
+    "tilt1080": _tilt1080,
+    "shadow1080": _shadow1080,
+    "distractors720": _distractors720,
+    "eyelids720": _eyelids720,
+    "offcentre1080": _offcentre1080,
+    "darkiris720": _darkiris720,
+    "arm1080": _arm1080,
+}
+
+
+def get_scene(name: str) -> Scene:
+    """The scene called ``name``; raises SynthError naming the known scenes otherwise."""
+    if name not in SCENES:
+        raise SynthError(f"unknown scene {name!r}; known scenes: {', '.join(SCENES)}")
+    return SCENES[name]()
