@@ -1,0 +1,207 @@
+"""``irisnav eval``: the paper's tables on its protocols, rendered by the project's renderer.
+
+- 2D iris recognition (paper Tab. I and II) on ``paper1080`` and ``paper360``: lost frames out of 300
+  (lost = untracked, or iris centre off by more than 30 px), mean and standard deviation of the
+  centre error in pixels over the frames not lost;
+- 3D orientation (paper Tab. III) on ``tilt1080``: per 5 deg of eye rotation, the true and estimated
+  normals and their angle, the mean, and ambiguity flips (the wrong one of the two solutions) —
+  for the exact perspective pose and the paper's weak-perspective formulas, from the same fits;
+- a PNG plot of estimated against true gaze angle.
+
+Frames are rendered in memory (lossless) and run through the stages' own nodes and wire codec.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from irisnav.bench.stats import table, write_json
+from irisnav.inproc import InprocGraph, Stage
+from irisnav.synth import Truth, get_scene
+from irisnav.tools.progress import Progress
+from schemas import EyePose, IrisFit
+from services.capture.config import CaptureConfig
+from services.capture.node import CaptureNode
+from services.capture.synthetic import calibration_of
+from services.common.geometry import angle_between_deg
+from services.common.run import setup_logging
+from services.detect.config import DetectConfig
+from services.detect.node import DetectNode, open_detector
+from services.fit.config import FitConfig
+from services.fit.node import FitNode
+from services.pose.config import PoseConfig
+from services.pose.node import PoseNode
+
+LOST_PX = 30.0
+FLIP_DEG = 10.0
+
+
+@dataclass
+class FrameResult:
+    frame: int
+    truth: Truth
+    fit: IrisFit | None = None
+    poses: dict[str, EyePose] = field(default_factory=dict)
+
+    def centre_error_px(self) -> float | None:
+        if self.fit is None or not self.fit.found or self.fit.iris is None:
+            return None
+        return float(math.hypot(self.fit.iris.cx - self.truth.iris.cx, self.fit.iris.cy - self.truth.iris.cy))
+
+    def gaze_error_deg(self, method: str) -> float | None:
+        p = self.poses.get(method)
+        if p is None or not p.tracked or p.normal is None:
+            return None
+        return angle_between_deg(np.array(p.normal), np.asarray(self.truth.normal))
+
+
+def run_scene(name: str, frames: int, model: str | None, progress: bool = True) -> list[FrameResult]:
+    """Render ``frames`` frames of scene ``name`` and run detect -> fit -> pose (exact and paper)."""
+    scene = get_scene(name)
+    cam = scene.camera
+    cal = calibration_of(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    capture = CaptureNode(CaptureConfig(source=f"synthetic:{name}", stamp="media"), cal)
+    det_cfg = DetectConfig(model=model or "")
+    graph = InprocGraph([
+        Stage("detect", DetectNode(det_cfg, open_detector(det_cfg)), frozenset({"image", "camera_info"})),
+        Stage("fit", FitNode(FitConfig()), frozenset({"regions"})),
+        Stage("pose", PoseNode(PoseConfig(method="exact")), frozenset({"iris", "camera_info"})),
+        Stage("pose_paper", PoseNode(PoseConfig(method="paper")), frozenset({"iris", "camera_info"})),
+    ])
+    bar = Progress(frames, f"eval {name}") if progress else None
+    results = []
+    for i in range(frames):
+        img, truth = scene.render(i, frames)
+        outs = capture.frame(img, round(i * 1e9 / scene.fps))
+        res = FrameResult(i, truth)
+        for topic, msg in graph.feed(outs):
+            if topic == "iris" and isinstance(msg, IrisFit):
+                res.fit = msg
+            elif topic == "eye" and isinstance(msg, EyePose):
+                res.poses[msg.method] = msg
+        results.append(res)
+        if bar:
+            bar.update()
+    if bar:
+        bar.close()
+    return results
+
+
+def tracking_figures(results: list[FrameResult]) -> dict[str, Any]:
+    errs = [r.centre_error_px() for r in results]
+    kept = [e for e in errs if e is not None and e <= LOST_PX]
+    return {"frames": len(results), "lost": len(results) - len(kept),
+            "mean_px": round(float(np.mean(kept)), 4) if kept else None,
+            "std_px": round(float(np.std(kept)), 4) if kept else None,
+            "max_px": round(float(np.max(kept)), 4) if kept else None}
+
+
+def yaw_of(n: Sequence[float]) -> float:
+    """Gaze yaw about the camera y axis, in the paper's sense (0 facing the camera)."""
+    return math.degrees(math.atan2(-float(n[0]), -float(n[2])))
+
+
+def orientation_figures(results: list[FrameResult], step_deg: float = 5.0) -> dict[str, Any]:
+    n = len(results)
+    angles = [-30.0 + 60.0 * i / max(1, n - 1) for i in range(n)]
+    rows = []
+    for target in np.arange(-30.0, 30.0 + 1e-9, step_deg):
+        i = int(np.argmin([abs(a - target) for a in angles]))
+        r = results[i]
+        row: dict[str, Any] = {"eye_deg": round(float(target), 1), "frame": i,
+                               "true_normal": [round(float(v), 4) for v in r.truth.normal]}
+        for method in ("exact", "paper"):
+            p = r.poses.get(method)
+            row[f"{method}_normal"] = [round(v, 4) for v in p.normal] if p and p.normal else None
+            err = r.gaze_error_deg(method)
+            row[f"{method}_error_deg"] = round(err, 4) if err is not None else None
+        rows.append(row)
+    out: dict[str, Any] = {"table": rows}
+    for method in ("exact", "paper"):
+        errs = [r.gaze_error_deg(method) for r in results]
+        valid = [e for e in errs if e is not None]
+        out[method] = {"mean_error_deg": round(float(np.mean(valid)), 4) if valid else None,
+                       "max_error_deg": round(float(np.max(valid)), 4) if valid else None,
+                       "untracked": sum(e is None for e in errs),
+                       "flips": sum(e is not None and e > FLIP_DEG for e in errs),
+                       "table_mean_error_deg": round(float(np.mean([row[f"{method}_error_deg"] for row in rows
+                                                                    if row[f"{method}_error_deg"] is not None])), 4)}
+    return out
+
+
+def plot_gaze(results: list[FrameResult], path: Path) -> None:
+    """Estimated against true gaze yaw (exact: green, paper: orange), drawn with OpenCV."""
+    w, h, m = 720, 560, 60
+    img = np.full((h, w, 3), 255, np.uint8)
+
+    def xy(true_deg: float, est_deg: float) -> tuple[int, int]:
+        return (int(m + (true_deg + 40) / 80 * (w - 2 * m)), int(h - m - (est_deg + 40) / 80 * (h - 2 * m)))
+
+    for v in range(-40, 41, 10):
+        cv2.line(img, xy(v, -40), xy(v, 40), (230, 230, 230), 1)
+        cv2.line(img, xy(-40, v), xy(40, v), (230, 230, 230), 1)
+        cv2.putText(img, str(v), (xy(v, -40)[0] - 10, h - m + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+        cv2.putText(img, str(v), (m - 35, xy(-40, v)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    cv2.line(img, xy(-40, -40), xy(40, 40), (160, 160, 160), 1)
+    for method, colour in (("paper", (0, 140, 255)), ("exact", (0, 160, 0))):
+        for r in results:
+            p = r.poses.get(method)
+            if p is not None and p.tracked and p.normal is not None:
+                cv2.circle(img, xy(yaw_of(r.truth.normal), yaw_of(p.normal)), 2, colour, -1)
+    cv2.putText(img, "gaze yaw: estimated vs true (deg)", (m, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
+    cv2.putText(img, "exact", (w - 150, 60), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 160, 0), 1)
+    cv2.putText(img, "paper formulas", (w - 150, 80), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 140, 255), 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="irisnav eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, default=300, help="frames per protocol (the paper: 300)")
+    p.add_argument("--scenes", nargs="*", default=["paper1080", "paper360"], help="2D tracking scenes")
+    p.add_argument("--orientation-scene", default="tilt1080", help="3D orientation scene")
+    p.add_argument("--model", default=None, help="detector .onnx (default: the shipped one)")
+    p.add_argument("--plot", default="eval_gaze.png", help="PNG of estimated vs true gaze angle")
+    p.add_argument("--json", default=None, metavar="OUT")
+    args = p.parse_args(argv)
+    setup_logging("eval")
+    figures: dict[str, Any] = {"tracking": {}, "orientation": {}}
+    for name in args.scenes:
+        figures["tracking"][name] = tracking_figures(run_scene(name, args.frames, args.model))
+    rows = [[n, f["frames"], f["lost"], f["mean_px"], f["std_px"], f["max_px"]]
+            for n, f in figures["tracking"].items()]
+    print(table("iris centre tracking (lost = untracked or > 30 px; error over frames not lost)",
+                ["scene", "frames", "lost", "mean px", "std px", "max px"], rows))
+    if args.orientation_scene:
+        res = run_scene(args.orientation_scene, args.frames, args.model)
+        orient = orientation_figures(res)
+        figures["orientation"] = {args.orientation_scene: orient}
+        figures["tracking"][args.orientation_scene] = tracking_figures(res)
+
+        def fmt(v: list[float] | None) -> str:
+            return "-" if v is None else "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"
+
+        trows = [[r["eye_deg"], fmt(r["true_normal"]), fmt(r["exact_normal"]), r["exact_error_deg"],
+                  fmt(r["paper_normal"]), r["paper_error_deg"]] for r in orient["table"]]
+        print(table(f"gaze normals on {args.orientation_scene} (camera frame, OpenCV axes)",
+                    ["eye deg", "true", "exact", "err deg", "paper formulas", "err deg"], trows))
+        for method in ("exact", "paper"):
+            m = orient[method]
+            print(f"{method:>6}: mean error {m['mean_error_deg']} deg over all frames (max {m['max_error_deg']}), "
+                  f"table mean {m['table_mean_error_deg']} deg, flips {m['flips']}, untracked {m['untracked']}")
+        plot_gaze(res, Path(args.plot))
+        print(f"plot: {args.plot}")
+    write_json(args.json, figures)
+    return 0
+
+
+__all__ = ["FrameResult", "main", "orientation_figures", "run_scene", "tracking_figures"]
