@@ -52,7 +52,8 @@ class Summary:
     def report(self) -> str:
         with self.lock:
             eyes, truth, arm, health = dict(self.eyes), dict(self.truth), list(self.arm), dict(self.health)
-        frames = health.get("capture").counters.get("frames", 0) if "capture" in health else len(truth)
+        cap = health.get("capture")
+        frames = cap.counters.get("published.image", 0) if cap is not None else len(truth)
         tracked = [e for e in eyes.values() if e.tracked]
         lines = ["", "irisnav demo summary", "--------------------",
                  f"frames captured      {frames}",

@@ -66,7 +66,8 @@ class Observer:
 def figures(obs: Observer, seconds: float) -> dict[str, Any]:
     with obs.lock:
         eyes, health = list(obs.eyes), dict(obs.health)
-    e2e, stages = [], {}
+    e2e: list[float] = []
+    stages: dict[str, list[float]] = {}
     for e in eyes:
         tr = e.header.trace
         if len(tr) < 2:

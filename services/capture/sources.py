@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, cast
 
 import cv2
 import numpy as np
@@ -44,7 +44,7 @@ class VideoSource:
 
     def __init__(self, name: str, target: str | int, is_file: bool) -> None:
         self.name = name
-        self.calibration = None
+        self.calibration: CameraCalibration | None = None
         self._target = target
         self._is_file = is_file
         self._cap = cv2.VideoCapture(target)
@@ -54,7 +54,7 @@ class VideoSource:
         if not ok or first is None:
             self._cap.release()
             raise BadInput(f"{name} delivers no frames (unreadable or empty)")
-        self._pending: Frame | None = first
+        self._pending: Frame | None = cast(Frame, first)
         fps = float(self._cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self.fps = fps if 0.5 < fps < 1000 else None
 
@@ -63,7 +63,7 @@ class VideoSource:
             f, self._pending = self._pending, None
             return f
         ok, frame = self._cap.read()
-        return frame if ok else None
+        return cast(Frame, frame) if ok else None
 
     def rewind(self) -> bool:
         if not self._is_file:
@@ -79,7 +79,7 @@ class VideoSource:
 class ImageFolderSource:
     def __init__(self, folder: Path, fps: float | None = None) -> None:
         self.name = f"image folder {folder}"
-        self.calibration = None
+        self.calibration: CameraCalibration | None = None
         self.fps = fps
         if not folder.is_dir():
             raise BadInput(f"image folder {folder} does not exist")
@@ -96,7 +96,7 @@ class ImageFolderSource:
             self._i += 1
             img = cv2.imread(str(p), cv2.IMREAD_COLOR)
             if img is not None:
-                return img
+                return cast(Frame, img)
             log.warning("skipping unreadable image %s", p)
         return None
 
@@ -124,11 +124,11 @@ class PatternSource:
         self._frames = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(4)]
         self._i = 0
         self.name = f"test pattern {w}x{h}"
-        self.fps = None
-        self.calibration = None
+        self.fps: float | None = None
+        self.calibration: CameraCalibration | None = None
 
     def read(self) -> Frame | None:
-        f = self._frames[self._i % len(self._frames)]
+        f: Frame = self._frames[self._i % len(self._frames)]
         self._i += 1
         return f
 

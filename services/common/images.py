@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -36,7 +38,7 @@ def image_to_array(msg: RawImage | CompressedImage) -> Frame:
         arr = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
         if arr is None:
             raise ValueError(f"cannot decode {msg.format} image")
-        return arr
+        return cast(Frame, arr)
     ch = 3 if msg.encoding == "bgr8" else 1
     a = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)[:, : msg.width * ch]
     return a.reshape(msg.height, msg.width, ch) if ch == 3 else a
