@@ -10,6 +10,7 @@ BENCHES = {
     "transport": "irisnav.bench.transport",
     "pipeline": "irisnav.bench.pipeline",
     "arm": "irisnav.bench.arm",
+    "recorder": "irisnav.bench.recorder",
 }
 
 

@@ -1,0 +1,75 @@
+"""Recorder settings (defaults < TOML ``[recorder]`` < flags)."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import msgspec
+
+from services.common.errors import BadInput
+
+
+class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    #: Rerun recording to write ("" = none)
+    rrd: str = ""
+    #: replayable log of every message's exact bytes ("" = none)
+    mcap: str = ""
+    #: > 0: start a Rerun gRPC server (the Rerun CLI, no window) on this port and stream to it
+    serve_port: int = 0
+    #: address that server binds; loopback unless you choose otherwise
+    serve_bind: str = "127.0.0.1"
+    #: memory the server keeps for late-joining viewers
+    serve_memory_limit: str = "512MiB"
+    #: stream to a viewer that is already running, e.g. rerun+http://127.0.0.1:9876/proxy ("" = none)
+    viewer_url: str = ""
+    #: log every Nth frame (by seq) to Rerun; the MCAP log always gets every frame
+    image_every: int = 1
+    jpeg_quality: int = 75
+    #: bound (MiB) on received messages waiting for the MCAP writer; beyond it messages are dropped and counted
+    queue_mib: int = 1024
+    #: bound on non-frame messages waiting for Rerun
+    rerun_queue: int = 4096
+    #: seconds between explicit flushes of the MCAP log and the Rerun sinks (about what a SIGKILL can lose)
+    flush_period_s: float = 0.5
+    #: the stand-off distance drawn on the gaze axis (where the arm puts the camera), mm
+    standoff_mm: float = 209.0
+    #: length of the drawn gaze arrow, mm
+    gaze_arrow_mm: float = 25.0
+    #: where the Rerun CLI server keeps its config and data (analytics off); "" = <project>/.cache/xdg
+    rerun_home: str = ""
+
+    def validate(self) -> None:
+        if not (self.rrd or self.mcap or self.serve_port or self.viewer_url):
+            raise ValueError("nothing to record to: give rrd, mcap, serve_port or viewer_url")
+        if self.rrd and self.mcap and self.rrd == self.mcap:
+            raise ValueError(f"rrd and mcap are the same file {self.rrd!r}")
+        if not 0 <= self.serve_port <= 65535:
+            raise ValueError(f"serve_port {self.serve_port} must be in 0..65535")
+        if self.viewer_url and not self.viewer_url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+            raise ValueError(f"viewer_url {self.viewer_url!r} must start with rerun://, rerun+http:// or "
+                             "rerun+https://")
+        if self.image_every < 1:
+            raise ValueError(f"image_every {self.image_every} must be >= 1")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality {self.jpeg_quality} must be in 1..100")
+        for name in ("queue_mib", "rerun_queue"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} {getattr(self, name)} must be >= 1")
+        for name in ("flush_period_s", "standoff_mm", "gaze_arrow_mm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} {v} must be > 0")
+
+
+def check_writable(path: str, what: str) -> Path:
+    """``path`` as an output file: its folder exists and is writable (BadInput naming it otherwise)."""
+    p = Path(path)
+    if p.is_dir():
+        raise BadInput(f"{what} {p} is a directory")
+    if not p.parent.is_dir():
+        raise BadInput(f"{what} {p}: folder {p.parent} does not exist")
+    if not os.access(p.parent, os.W_OK):
+        raise BadInput(f"{what} {p}: folder {p.parent} is not writable")
+    return p
