@@ -84,6 +84,16 @@ class Summary:
         return "\n".join(lines)
 
 
+def with_option(argv: list[str], flag: str, value: str) -> list[str]:
+    """``argv`` with ``flag value`` set (replacing the graph's own value, if any)."""
+    out = list(argv)
+    if flag in out:
+        out[out.index(flag) + 1] = value
+    else:
+        out += [flag, value]
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="irisnav demo", description=__doc__)
     p.add_argument("graph", nargs="?", default="deploy/local.toml")
@@ -105,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     for proc in graph.process:
         if proc.name == "recorder":
-            proc.args += ["--rrd", args.rrd, "--mcap", args.mcap]
+            proc.args = with_option(with_option(proc.args, "--rrd", args.rrd), "--mcap", args.mcap)
     sup = Supervisor(graph, Path(args.log_dir))
     signal.signal(signal.SIGINT, lambda *_: sup.stop.set())
     signal.signal(signal.SIGTERM, lambda *_: sup.stop.set())

@@ -1,0 +1,118 @@
+"""Settings of the fit stage; the defaults work on the project's renders and the paper's protocols."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+
+
+class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The paper's coarse step, the sub-pixel limbus refinement, the eye prior, acceptance.
+
+    ``*_frac`` lengths are fractions of the expected iris radius, half the iris box's longer
+    side, so the same settings serve 640x360 and 1920x1080.
+    """
+
+    # coarse step (the paper): thd = mean(region) * k in the iris box grown by box_margin
+    k: float = 0.95
+    box_margin: float = 0.25
+    """fraction of the box size added on every side of the iris box (threshold region, and how
+    far outside the box the iris centre may be)"""
+    coarse_ransac_iterations: int = 24
+    coarse_ransac_threshold_frac: float = 0.04
+
+    # refinement: edges along normals of the current ellipse
+    rays: int = 96
+    refine_iterations: int = 2
+    search_frac: float = 0.35
+    """half-width of the first search window along each normal"""
+    search_shrink: float = 0.25
+    """each further search window is this fraction of the one before"""
+    search_min_px: float = 3.0
+    """narrowest search half-width"""
+    sample_step_px: float = 0.5
+    blur_sigma_px: float = 1.0
+    min_contrast: float = 0.06
+    """least dark->bright rise across an edge, relative to its bright side (shadow-invariant)"""
+    contrast_span_px: float = 2.0
+    """the rise is taken between the points this far inside and outside the edge"""
+    whiteness_weight: bool = True
+    """weight the edges of colour crops by how white their outer side is (sclera, not skin)"""
+    whiteness_range: tuple[float, float] = (0.7, 0.9)
+    """whiteness (min/max colour channel, balanced on the sclera) mapped to weights 0..1"""
+    ransac_iterations: int = 64
+    inlier_threshold_px: float = 1.0
+    inlier_threshold_frac: float = 0.012
+    """inlier distance: max(inlier_threshold_px, inlier_threshold_frac * radius)"""
+    lm_iterations: int = 12
+    """most geometric (Levenberg-Marquardt) steps on the last search; it stops once the centre
+    and axes move less than 0.001 px"""
+    edge_noise_floor_px: float = 0.1
+    """least edge noise assumed when weighing the edges against the eye prior"""
+    seed: int = 0
+    """RANSAC's random seed: the same frame always gives the same fit"""
+
+    # eye prior: the iris centre lies eye_depth_ratio * a * sin(tilt) from the eyeball centre
+    # (the sclera box's centre) along the ellipse's minor axis, with cos(tilt) = b / a
+    eye_prior: bool = True
+    eye_depth_ratio: float = 1.75
+    """limbus-plane depth over iris radius (about 10.4 mm / 5.9 mm)"""
+    eye_sigma_frac: float = 0.15
+    """uncertainty of that centre as a fraction of a (sclera box error, anatomy, perspective)"""
+    eye_gate: float = 3.0
+    """fits more than eye_gate sigmas from the prior are rejected (RANSAC hypotheses: twice that)"""
+    eye_gate_support: float = 0.6
+    """the gate applies only to fits whose support is below this fraction of the rays"""
+
+    # acceptance
+    min_inliers: int = 16
+    min_inlier_fraction: float = 0.2
+    """least (whiteness-weighted) inlier support as a fraction of the rays"""
+    min_size_ratio: float = 0.8
+    max_size_ratio: float = 1.5
+    """the major semi-axis must lie in [min_size_ratio, max_size_ratio] x the expected radius
+    (more than 1 when lids hide part of the iris from the box)"""
+    min_axis_ratio: float = 0.4
+    """least minor/major semi-axis ratio (0.4: a 66 deg gaze)"""
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad field."""
+        positive = {
+            "k": self.k, "coarse_ransac_threshold_frac": self.coarse_ransac_threshold_frac,
+            "search_frac": self.search_frac, "search_min_px": self.search_min_px,
+            "sample_step_px": self.sample_step_px, "contrast_span_px": self.contrast_span_px,
+            "inlier_threshold_px": self.inlier_threshold_px, "edge_noise_floor_px": self.edge_noise_floor_px,
+            "eye_depth_ratio": self.eye_depth_ratio, "eye_sigma_frac": self.eye_sigma_frac,
+            "eye_gate": self.eye_gate, "min_size_ratio": self.min_size_ratio, "min_axis_ratio": self.min_axis_ratio,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value}")
+        non_negative = {"box_margin": self.box_margin, "blur_sigma_px": self.blur_sigma_px,
+                        "min_contrast": self.min_contrast, "inlier_threshold_frac": self.inlier_threshold_frac}
+        for name, value in non_negative.items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+        counts = {"coarse_ransac_iterations": (self.coarse_ransac_iterations, 1), "rays": (self.rays, 12),
+                  "refine_iterations": (self.refine_iterations, 1), "ransac_iterations": (self.ransac_iterations, 1),
+                  "lm_iterations": (self.lm_iterations, 1), "min_inliers": (self.min_inliers, 5)}
+        for name, (count, low) in counts.items():
+            if count < low:
+                raise ValueError(f"{name} must be >= {low}, got {count}")
+        checks = [
+            ("k", self.k <= 2.0, "must be <= 2 (a threshold above twice the mean keeps everything)"),
+            ("search_frac", self.search_frac < 1.0, "must be < 1"),
+            ("search_shrink", 0.0 < self.search_shrink <= 1.0, "must be in (0, 1]"),
+            ("whiteness_range", 0.0 <= self.whiteness_range[0] < self.whiteness_range[1] <= 1.0,
+             "must be (low, high) with 0 <= low < high <= 1"),
+            ("min_inliers", self.min_inliers <= self.rays, f"must be <= rays ({self.rays})"),
+            ("min_inlier_fraction", 0.0 <= self.min_inlier_fraction <= 1.0, "must be in [0, 1]"),
+            ("eye_gate_support", 0.0 <= self.eye_gate_support <= 1.0, "must be in [0, 1]"),
+            ("max_size_ratio", self.max_size_ratio > self.min_size_ratio,
+             f"must exceed min_size_ratio ({self.min_size_ratio})"),
+            ("min_axis_ratio", self.min_axis_ratio <= 1.0, "must be <= 1"),
+        ]
+        for name, ok, why in checks:
+            if not ok:
+                raise ValueError(f"{name} {why}, got {getattr(self, name)}")

@@ -1,0 +1,634 @@
+"""Iris (limbus) ellipse fit inside the detector's iris box: pure numpy + OpenCV.
+
+1. The paper's coarse step (Sec. III-A): binarize the region with the adaptive threshold
+   ``thd = mean(region) * k``, take the edges (contours) of the dark blobs, their convex hulls,
+   the largest hull, and fit an ellipse to its vertices with RANSAC.
+2. A sub-pixel refinement of the limbus. Intensity profiles are sampled along normals of the
+   current ellipse; on each, the strongest dark->bright (iris->sclera) transition is located to a
+   fraction of a pixel (gradient peak of the smoothed image, parabolic interpolation) and kept if
+   its rise is large relative to its own bright side -- a per-ray, shadow-invariant contrast
+   test. Each edge point is weighted by how white the image is just outside it (the sclera is
+   white; lid skin, drapes and iris fibres are coloured), which keeps eyelid margins out. A
+   RANSAC over the edge points (hypotheses limited to what the boxes allow) rejects eyelids,
+   highlights and shadow edges and a direct fit of its inliers follows; the search is repeated
+   in a narrower window and ends with a geometric (Levenberg-Marquardt, Tukey-weighted) fit.
+3. An eye prior in that geometric fit: the iris centre lies ``D a sin(tilt)`` from the eyeball
+   centre (taken as the sclera box's centre) along the minor axis, ``cos(tilt) = b / a``. With
+   the limbus seen all round the edges outweigh it completely; when lids leave one short arc it
+   supplies what the arc cannot, and such weakly supported fits must agree with it (a fit
+   along lid margins does not). If nothing is found with it, the fit is retried without it at
+   half the confidence (the sclera box may be wrong).
+
+The refinement starts from the coarse ellipse and from the ellipse inscribed in the box; the
+better-supported result wins. Search windows are sized from the box, so the pupil edge (well
+inside the limbus) is not searched. The working image is the darkest colour channel, in which
+the sclera stays bright while the iris and the skin darken.
+
+Coordinates returned are full-frame pixels, origin at the top-left pixel's centre.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from services.common.geometry import Ellipse, conic_to_ellipse, ellipse_from_cv, normalize_ellipse
+from services.fit.config import FitConfig
+
+FloatArray = NDArray[np.float64]
+Image = NDArray[np.uint8]
+BoxPx = tuple[float, float, float, float]
+"""An axis-aligned box ``(x0, y0, x1, y1)`` in pixels."""
+
+
+class FitInputError(ValueError):
+    """The crop or the iris box cannot be used; ``reason`` is a short, countable label."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """The iris ellipse (full-frame px; also set when found is False but a rejected fit exists),
+    inlier count, RMS inlier distance, confidence in [0, 1], sclera centre, and why not found."""
+
+    found: bool
+    ellipse: Ellipse | None = None
+    inliers: int = 0
+    residual_px: float = 0.0
+    confidence: float = 0.0
+    sclera_center: tuple[float, float] | None = None
+    reason: str = ""
+
+
+# -------------------------------------------------------------------------------------- public API
+
+
+def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: BoxPx | None,
+             config: FitConfig) -> FitResult:
+    """Fit the limbus ellipse inside ``iris_box``.
+
+    ``crop`` is the eye-region image (HxW mono or HxWx3 BGR, uint8) whose top-left pixel is at
+    ``offset = (x0, y0)`` in the full frame; the boxes are full-frame ``(x0, y0, x1, y1)``.
+    The sclera centre is the sclera box's centre: the detector boxes the visible eye (sclera and
+    iris inside the lid opening), so it does not follow the iris as the eye turns. Raises
+    :class:`FitInputError` if the crop or the iris box is unusable.
+    """
+    mono = to_mono(crop)
+    ox, oy = offset
+    box = _box_in_crop(iris_box, mono.shape, ox, oy)
+    sclera = None if sclera_box is None else (sclera_box[0] - ox, sclera_box[1] - oy,
+                                              sclera_box[2] - ox, sclera_box[3] - oy)
+    fit = _fit_in_crop(mono, crop, box, sclera, config)
+    centre = None if sclera_box is None else ((sclera_box[0] + sclera_box[2]) / 2.0,
+                                              (sclera_box[1] + sclera_box[3]) / 2.0)
+    e = fit.ellipse
+    return replace(fit, ellipse=None if e is None else Ellipse(e.cx + ox, e.cy + oy, e.a, e.b, e.angle_deg),
+                   sclera_center=centre)
+
+
+def plain_fit(crop: Image, offset: tuple[int, int], iris_box: BoxPx, k: float = 0.95,
+              margin: float = 0.25) -> Ellipse | None:
+    """Baseline for comparison: ``thd = mean * k`` threshold, the largest dark contour, one
+    least-squares ellipse through all its points (no hulls, RANSAC or refinement)."""
+    mono = to_mono(crop)
+    box = _box_in_crop(iris_box, mono.shape, offset[0], offset[1])
+    x0, y0, _, _ = region = _grow(box, margin, mono.shape)
+    contours = _dark_contours(mono, region, k)
+    if not contours:
+        return None
+    largest = max(contours, key=cv2.contourArea)
+    if len(largest) < 5:
+        return None
+    (cx, cy), (w, h), angle = cv2.fitEllipse(largest)
+    e = ellipse_from_cv(((cx, cy), (w, h), angle))
+    return Ellipse(e.cx + x0 + offset[0], e.cy + y0 + offset[1], e.a, e.b, e.angle_deg)
+
+
+def to_mono(crop: Image) -> Image:
+    """The working image: a mono crop as is, a BGR crop's darkest channel (per pixel).
+
+    FitInputError unless ``crop`` is an HxW, HxWx1 or HxWx3 uint8 array of at least 8x8 px."""
+    if not isinstance(crop, np.ndarray) or crop.dtype != np.uint8:
+        raise FitInputError("bad_crop", "crop must be a uint8 numpy array")
+    if crop.ndim == 3 and crop.shape[2] == 3:
+        crop = np.asarray(cv2.min(cv2.min(crop[:, :, 0], crop[:, :, 1]), crop[:, :, 2]), dtype=np.uint8)
+    elif crop.ndim == 3 and crop.shape[2] == 1:
+        crop = crop[:, :, 0]
+    if crop.ndim != 2:
+        raise FitInputError("bad_crop", f"crop must be HxW or HxWx3, got shape {crop.shape}")
+    if crop.shape[0] < 8 or crop.shape[1] < 8:
+        raise FitInputError("crop_too_small", f"crop of {crop.shape[1]}x{crop.shape[0]} px is too small")
+    return np.ascontiguousarray(crop)
+
+
+# ------------------------------------------------------------------------------------ input checks
+
+
+def _box_in_crop(box: BoxPx, shape: tuple[int, ...], ox: float, oy: float) -> BoxPx:
+    """The iris box in crop pixels; FitInputError if it is malformed or not inside the crop."""
+    if len(box) != 4 or not all(math.isfinite(v) for v in box):
+        raise FitInputError("bad_box", f"iris box {box} is not 4 finite numbers")
+    x0, y0, x1, y1 = box[0] - ox, box[1] - oy, box[2] - ox, box[3] - oy
+    if not (x1 > x0 and y1 > y0):
+        raise FitInputError("bad_box", f"iris box {box} is empty")
+    h, w = shape[0], shape[1]
+    if x1 - x0 > w + 1 or y1 - y0 > h + 1:
+        raise FitInputError("crop_too_small", f"crop of {w}x{h} px is smaller than the iris box {box}")
+    if x0 < -1 or y0 < -1 or x1 > w + 1 or y1 > h + 1:
+        raise FitInputError("box_outside_crop",
+                            f"iris box {box} is not inside the {w}x{h} px crop at ({ox}, {oy})")
+    if x1 - x0 < 6 or y1 - y0 < 6:
+        raise FitInputError("box_too_small", f"iris box {box} is smaller than 6 px")
+    return x0, y0, x1, y1
+
+
+def _grow(box: BoxPx, margin: float, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """Integer bounds (end-exclusive) of ``box`` grown by ``margin`` x its size on every side,
+    clipped to an image of ``shape``."""
+    mx, my = margin * (box[2] - box[0]), margin * (box[3] - box[1])
+    return (max(int(math.floor(box[0] - mx)), 0), max(int(math.floor(box[1] - my)), 0),
+            min(int(math.ceil(box[2] + mx)) + 1, shape[1]), min(int(math.ceil(box[3] + my)) + 1, shape[0]))
+
+
+# --------------------------------------------------------------------------------- what is allowed
+
+
+@dataclass(frozen=True)
+class _Prior:
+    """What the boxes allow: a centre region, a range of major semi-axes, a least minor/major
+    ratio, and (with ``eye``, the eyeball centre's image) where the iris centre should be."""
+
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+    a_min: float
+    a_max: float
+    min_axis_ratio: float
+    eye: tuple[float, float] | None
+    depth_ratio: float
+    eye_sigma_frac: float
+    eye_gate: float
+
+    @staticmethod
+    def from_boxes(box: BoxPx, sclera: BoxPx | None, radius: float, cfg: FitConfig) -> _Prior:
+        mx, my = cfg.box_margin * (box[2] - box[0]), cfg.box_margin * (box[3] - box[1])
+        eye = None
+        if sclera is not None and cfg.eye_prior:
+            eye = ((sclera[0] + sclera[2]) / 2.0, (sclera[1] + sclera[3]) / 2.0)
+        return _Prior(box[0] - mx, box[1] - my, box[2] + mx, box[3] + my, cfg.min_size_ratio * radius,
+                      cfg.max_size_ratio * radius, cfg.min_axis_ratio, eye, cfg.eye_depth_ratio,
+                      cfg.eye_sigma_frac, cfg.eye_gate)
+
+    def rejection(self, e: Ellipse, eye: bool = True) -> str:
+        """Why ``e`` cannot be the boxed iris ("" if it can); the eye prior counts if ``eye``."""
+        if not self.a_min <= e.a <= self.a_max:
+            return "implausible_size"
+        if e.b < self.min_axis_ratio * e.a:
+            return "implausible_shape"
+        if not (self.x0 <= e.cx <= self.x1 and self.y0 <= e.cy <= self.y1):
+            return "outside_box"
+        minor = np.array([math.radians(e.angle_deg + 90.0)])
+        if eye and not self.near_eye(np.array([e.cx]), np.array([e.cy]), np.array([e.a]), np.array([e.b]), minor)[0]:
+            return "off_eye_prior"
+        return ""
+
+    def admits(self, cx: FloatArray, cy: FloatArray, a: FloatArray, b: FloatArray,
+               minor_rad: FloatArray) -> NDArray[np.bool_]:
+        """Vectorized :meth:`rejection` == "" (NaN parameters are not admitted)."""
+        with np.errstate(invalid="ignore"):
+            ok = ((a >= self.a_min) & (a <= self.a_max) & (b >= self.min_axis_ratio * a)
+                  & (cx >= self.x0) & (cx <= self.x1) & (cy >= self.y0) & (cy <= self.y1))
+        return ok & self.near_eye(cx, cy, a, b, minor_rad, 2.0 * self.eye_gate)
+
+    def near_eye(self, cx: FloatArray, cy: FloatArray, a: FloatArray, b: FloatArray, minor_rad: FloatArray,
+                 gate: float | None = None) -> NDArray[np.bool_]:
+        """Within ``gate`` (default ``eye_gate``) sigmas of the eye prior; all True without an eye."""
+        if self.eye is None:
+            return np.ones(len(cx), dtype=bool)
+        with np.errstate(invalid="ignore"):
+            dx, dy = self.eye_offset(cx, cy, a, b, minor_rad)
+            return np.hypot(dx, dy) <= (self.eye_gate if gate is None else gate) * self.eye_sigma_frac * a
+
+    def eye_offset(self, cx: FloatArray, cy: FloatArray, a: FloatArray, b: FloatArray,
+                   minor_rad: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Ellipse centres minus where the eye prior puts them (px); needs ``eye``."""
+        assert self.eye is not None
+        ox, oy = cx - self.eye[0], cy - self.eye[1]
+        mx, my = np.cos(minor_rad), np.sin(minor_rad)
+        sin_tilt = np.sqrt(np.clip(1.0 - (b / a) ** 2, 0.0, 1.0))
+        reach = np.where(ox * mx + oy * my < 0, -1.0, 1.0) * self.depth_ratio * a * sin_tilt
+        return ox - reach * mx, oy - reach * my
+
+
+@dataclass(frozen=True)
+class _Patch:
+    """The smoothed working image around the iris, its colour pixels (None for a mono crop or
+    with whiteness weighting off), and its top-left corner in crop pixels."""
+
+    img: NDArray[np.float32]
+    bgr: Image | None
+    x0: int
+    y0: int
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    ellipse: Ellipse
+    inliers: int
+    residual_px: float
+    support: float
+    """sum of the inliers' whiteness weights"""
+
+    def score(self, threshold_px: float) -> float:
+        return self.support * (1.0 - 0.5 * min(self.residual_px / threshold_px, 1.0))
+
+
+# ------------------------------------------------------------------------------------ the fit
+
+
+def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig) -> FitResult:
+    """The fit in crop pixels (sclera centre not set)."""
+    radius = max(box[2] - box[0], box[3] - box[1]) / 2.0
+    sx0, sy0, sx1, sy1 = _grow(box, cfg.search_frac + 0.2, mono.shape)
+    img = mono[sy0:sy1, sx0:sx1].astype(np.float32)
+    if cfg.blur_sigma_px > 0:
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), cfg.blur_sigma_px), dtype=np.float32)
+    bgr = crop[sy0:sy1, sx0:sx1] if crop.ndim == 3 and crop.shape[2] == 3 and cfg.whiteness_weight else None
+    patch = _Patch(img, bgr, sx0, sy0)
+    prior = _Prior.from_boxes(box, sclera, radius, cfg)
+    fit = _fit_with(prior, mono, patch, box, radius, cfg)
+    if not fit.found and prior.eye is not None:
+        # the sclera box may be wrong; a fit that disagrees with it is worth half as much
+        retry = _fit_with(replace(prior, eye=None), mono, patch, box, radius, cfg)
+        fit = replace(retry, confidence=0.5 * retry.confidence) if retry.found else fit
+    return fit
+
+
+def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: float, cfg: FitConfig) -> FitResult:
+    threshold = max(cfg.inlier_threshold_px, cfg.inlier_threshold_frac * radius)
+    rng = np.random.default_rng(cfg.seed)
+    starts = []
+    coarse = _coarse_ellipse(mono, box, radius, prior, cfg, rng)
+    if coarse is not None and not prior.rejection(coarse, eye=False):
+        starts.append(coarse)
+    starts.append(Ellipse((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0,
+                          (box[2] - box[0]) / 2.0, (box[3] - box[1]) / 2.0, 0.0))
+    best: _Candidate | None = None
+    reason = "no_edges"
+    rejected: _Candidate | None = None
+    for start in starts:
+        cand, reason = _refine(patch, start, radius, threshold, prior, cfg, rng)
+        if cand is not None and not reason:
+            # a fit seen nearly all round needs no eye prior (which is only weak perspective)
+            reason = prior.rejection(cand.ellipse, eye=cand.support < cfg.eye_gate_support * cfg.rays)
+        if cand is None or reason:
+            rejected = rejected or cand
+            continue
+        if best is None or cand.score(threshold) > best.score(threshold):
+            best = cand
+        if best.score(threshold) >= 0.6 * cfg.rays:
+            break
+    if best is not None and best.support < max(cfg.min_inliers, cfg.min_inlier_fraction * cfg.rays):
+        rejected, best, reason = best, None, "too_few_inliers"
+    if best is None:
+        e = None if rejected is None else rejected.ellipse
+        return FitResult(found=False, ellipse=e, reason=reason)
+    return FitResult(found=True, ellipse=best.ellipse, inliers=best.inliers, residual_px=best.residual_px,
+                     confidence=min(best.score(threshold) / cfg.rays, 1.0))
+
+
+# -------------------------------------------------------------------------- coarse step (the paper)
+
+
+def _dark_contours(mono: Image, region: tuple[int, int, int, int], k: float) -> list[NDArray[np.int32]]:
+    """Edges of the dark blobs in ``region`` of ``mono`` after the adaptive threshold
+    ``thd = mean(region) * k`` (region coordinates)."""
+    x0, y0, x1, y1 = region
+    sub = mono[y0:y1, x0:x1]
+    binary = (sub < float(sub.mean()) * k).astype(np.uint8)
+    binary = np.asarray(cv2.morphologyEx(binary, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)), dtype=np.uint8)
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return [np.asarray(c, dtype=np.int32) for c in contours]
+
+
+def _coarse_ellipse(mono: Image, box: BoxPx, radius: float, prior: _Prior, cfg: FitConfig,
+                    rng: np.random.Generator) -> Ellipse | None:
+    """Largest convex hull of the dark blobs' edges, RANSAC ellipse on its vertices (crop px)."""
+    region = _grow(box, cfg.box_margin, mono.shape)
+    contours = _dark_contours(mono, region, cfg.k)
+    if not contours:
+        return None
+    hull = max((cv2.convexHull(c) for c in contours), key=cv2.contourArea)
+    pts = hull.reshape(-1, 2).astype(np.float64) + region[:2]
+    if len(pts) < 6:
+        return None
+    ones = np.ones(len(pts))
+    inliers = _ransac_conic(pts, ones, cfg.coarse_ransac_threshold_frac * radius, cfg.coarse_ransac_iterations,
+                            prior, rng)
+    if inliers is None or inliers.sum() < 6:
+        return None
+    return _conic_ellipse(_fit_conic(pts[inliers], ones[inliers]))
+
+
+# ---------------------------------------------------------------------------- sub-pixel refinement
+
+
+def _refine(patch: _Patch, start: Ellipse, radius: float, threshold: float, prior: _Prior, cfg: FitConfig,
+            rng: np.random.Generator) -> tuple[_Candidate | None, str]:
+    """Edge points along the normals of the current ellipse, then: on the first (widest) search
+    RANSAC and a direct fit of its inliers; on the last, the geometric fit with the eye prior;
+    in between, Tukey-weighted direct fits. Each window is ``search_shrink`` x the last."""
+    e = start
+    pts, wts = np.empty((0, 2)), np.empty(0)
+    for it in range(cfg.refine_iterations):
+        half = max(cfg.search_min_px, cfg.search_frac * radius * cfg.search_shrink**it)
+        pts, wts = _edge_points(patch, e, half, cfg)
+        if len(pts) < cfg.min_inliers:
+            return None, "too_few_edges"
+        if it == 0:
+            inliers = _ransac_conic(pts, wts, threshold, cfg.ransac_iterations, prior, rng)
+            if inliers is None or inliers.sum() < cfg.min_inliers:
+                return None, "no_consensus"
+            fitted = _conic_ellipse(_fit_conic(pts[inliers], wts[inliers]))
+            if it == cfg.refine_iterations - 1 and fitted is not None:
+                fitted = _lm_fit(fitted, pts, wts, threshold, prior, cfg)
+        elif it == cfg.refine_iterations - 1:
+            fitted = _lm_fit(e, pts, wts, threshold, prior, cfg)
+        else:
+            fitted = _tukey_refit(e, pts, wts, threshold)
+        if fitted is None:
+            return None, "no_ellipse"
+        e = fitted
+    d = np.abs(_signed_distances(_params(e), pts)[0])
+    inl = (d < threshold) & (wts > 0.5)
+    if inl.sum() < 5:
+        return None, "too_few_inliers"
+    return _Candidate(e, int(inl.sum()), float(np.sqrt(np.mean(d[inl] ** 2))), float(wts[d < threshold].sum())), ""
+
+
+def _edge_points(patch: _Patch, e: Ellipse, half: float, cfg: FitConfig) -> tuple[FloatArray, FloatArray]:
+    """Sub-pixel dark->bright (inside->outside) edge points along ``cfg.rays`` normals of ``e``
+    (crop pixels, at most one per ray) and their whiteness weights.
+
+    On each profile the strongest rising gradient within ``half`` px of ``e`` is taken and located
+    to a fraction of a sample by a parabola through the gradient's peak; it is kept if the rise
+    over +-``contrast_span_px`` is at least ``min_contrast`` of the bright side (a ratio, so a
+    shadow darkening both sides does not change the test)."""
+    t = np.linspace(0.0, 2.0 * math.pi, cfg.rays, endpoint=False)
+    ct, st = np.cos(t), np.sin(t)
+    th = math.radians(e.angle_deg)
+    c, s = math.cos(th), math.sin(th)
+    px = (e.cx - patch.x0) + (c * e.a) * ct - (s * e.b) * st
+    py = (e.cy - patch.y0) + (s * e.a) * ct + (c * e.b) * st
+    nlx, nly = e.b * ct, e.a * st
+    inv = 1.0 / np.hypot(nlx, nly)
+    nx, ny = (c * nlx - s * nly) * inv, (s * nlx + c * nly) * inv
+
+    step = cfg.sample_step_px
+    m = max(2, int(round(cfg.contrast_span_px / step)))
+    n_half = max(int(half / step), m + 2)
+    offs = np.arange(-n_half, n_half + 1) * step
+    xs = (px[:, None] + np.outer(nx, offs)).astype(np.float32)
+    ys = (py[:, None] + np.outer(ny, offs)).astype(np.float32)
+    # samples reaching outside the patch come back NaN and are never chosen
+    prof = cv2.remap(patch.img, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=math.nan)
+    grad = prof[:, 2:] - prof[:, :-2]  # grad[:, j] is at sample j + 1
+    cand = grad[:, m - 1 : prof.shape[1] - 1 - m]  # samples m .. L-1-m, where both contrast ends exist
+    k = np.argmax(np.where(np.isnan(cand), -np.inf, cand), axis=1) + m
+    rows = np.arange(cfg.rays)
+    g0, gm, gp = grad[rows, k - 1], grad[rows, k - 2], grad[rows, k]
+    bright, dark = prof[rows, k + m], prof[rows, k - m]
+    # a bright side below 32 DN counts as 32, so that noise in black areas makes no edge
+    ok = (g0 > 0) & (bright - dark >= cfg.min_contrast * np.maximum(bright, 32.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.clip(0.5 * (gm - gp) / (gm - 2.0 * g0 + gp), -0.5, 0.5)
+    ok &= np.isfinite(delta)
+    pos = (k - n_half + delta) * step
+    ex, ey = px[ok] + nx[ok] * pos[ok], py[ok] + ny[ok] * pos[ok]
+    wts = np.ones(len(ex)) if patch.bgr is None else _outer_whiteness(patch.bgr, ex, ey, nx[ok], ny[ok], cfg)
+    return np.column_stack((ex + patch.x0, ey + patch.y0)), wts
+
+
+def _outer_whiteness(bgr: Image, ex: FloatArray, ey: FloatArray, nx: FloatArray, ny: FloatArray,
+                     cfg: FitConfig) -> FloatArray:
+    """Weights in [0, 1] from how white the image is just outside each edge point (patch px).
+
+    Whiteness is the min/max ratio of the colour channels, after balancing them on the brightest
+    outside samples (most likely sclera), so neither a shadow nor a colour cast changes it."""
+    outs = (cfg.contrast_span_px + 1.0, cfg.contrast_span_px + 3.0)
+    xs = np.concatenate([ex + nx * o for o in outs]).astype(np.float32)[:, None]
+    ys = np.concatenate([ey + ny * o for o in outs]).astype(np.float32)[:, None]
+    samples = cv2.remap(bgr, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    col = samples.reshape(len(outs), -1, 3).astype(np.float64).mean(axis=0)
+    if len(col) == 0:
+        return np.empty(0)
+    lo = col.min(axis=1)
+    col = col / np.maximum(col[lo >= 0.8 * lo.max()].mean(axis=0), 1.0)
+    white = col.min(axis=1) / np.maximum(col.max(axis=1), 1e-6)
+    w0, w1 = cfg.whiteness_range
+    return np.clip((white - w0) / (w1 - w0), 0.0, 1.0)
+
+
+def _tukey_refit(e: Ellipse, pts: FloatArray, wts: FloatArray, threshold: float) -> Ellipse | None:
+    """One direct fit weighted by Tukey biweights (cut-off 2 x threshold) of the distances to ``e``."""
+    r = _signed_distances(_params(e), pts)[0] / (2.0 * threshold)
+    keep = (np.abs(r) < 1.0) & (wts > 0)
+    if np.count_nonzero(keep) < 5:
+        return None
+    return _conic_ellipse(_fit_conic(pts[keep], wts[keep] * (1.0 - r[keep] ** 2) ** 2))
+
+
+def _lm_fit(e: Ellipse, pts: FloatArray, wts: FloatArray, threshold: float, prior: _Prior,
+            cfg: FitConfig) -> Ellipse | None:
+    """Levenberg-Marquardt on (cx, cy, a, b, angle) of the Tukey- and whiteness-weighted edge
+    distances (in units of their robust spread) plus the eye prior's two pseudo-residuals."""
+    p = _params(e)[0]
+    d = np.abs(_signed_distances(p[None, :], pts)[0])
+    near = d < threshold
+    noise = max(1.4826 * float(np.median(d[near])) if near.any() else threshold, cfg.edge_noise_floor_px)
+    steps = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-5])
+    probe = np.vstack([np.zeros(5), np.diag(steps)])
+    damping = 1e-3
+    for _ in range(cfg.lm_iterations):
+        D = _signed_distances(p + probe, pts)  # at p, then with one parameter nudged per row
+        r = D[0] / (2.0 * threshold)
+        sw = np.sqrt(wts * np.where(np.abs(r) < 1.0, (1.0 - r * r) ** 2, 0.0)) / noise
+        if np.count_nonzero(sw) < 5:
+            return None
+        R = np.hstack([D * sw, _eye_residuals(p + probe, prior)])
+        J = ((R[1:] - R[0]) / steps[:, None]).T
+        H, g, cost = J.T @ J, J.T @ R[0], float(R[0] @ R[0])
+        moved = None
+        for _ in range(4):
+            try:
+                q = p + np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-9), -g)
+            except np.linalg.LinAlgError:
+                return None
+            rq = np.hstack([_signed_distances(q[None, :], pts)[0] * sw, _eye_residuals(q[None, :], prior)[0]])
+            if q[2] > 0 and q[3] > 0 and float(rq @ rq) < cost:
+                moved, p, damping = q - p, q, damping * 0.3
+                break
+            damping *= 10.0
+        if moved is None or float(np.max(np.abs(moved[:4]))) < 1e-3:
+            break
+    out = normalize_ellipse(p[0], p[1], p[2], p[3], math.degrees(p[4]))
+    return out if all(math.isfinite(v) for v in out) else None
+
+
+def _params(e: Ellipse) -> FloatArray:
+    """``e`` as a (1, 5) parameter row (cx, cy, a, b, angle_rad)."""
+    return np.array([[e.cx, e.cy, e.a, e.b, math.radians(e.angle_deg)]])
+
+
+def _signed_distances(P: FloatArray, pts: FloatArray) -> FloatArray:
+    """First-order signed distances (px, positive outside) of the points to each ellipse
+    ``P[k] = (cx, cy, a, b, angle_rad)`` (``a`` along the angle): shape (k, n)."""
+    cx, cy, a, b, t = (P[:, i : i + 1] for i in range(5))
+    c, s = np.cos(t), np.sin(t)
+    dx, dy = pts[:, 0] - cx, pts[:, 1] - cy
+    u, v = (c * dx + s * dy) / a, (-s * dx + c * dy) / b
+    rho = np.sqrt(u * u + v * v)
+    grad = np.sqrt((u / a) ** 2 + (v / b) ** 2) / np.maximum(rho, 1e-12)
+    return (rho - 1.0) / np.maximum(grad, 1e-12)
+
+
+def _eye_residuals(P: FloatArray, prior: _Prior) -> FloatArray:
+    """The eye prior's pseudo-residuals (centre offset over its sigma) for each parameter row:
+    shape (k, 2), or (k, 0) without an eye."""
+    if prior.eye is None:
+        return np.empty((len(P), 0))
+    a, b = np.maximum(P[:, 2], P[:, 3]), np.minimum(P[:, 2], P[:, 3])
+    minor = P[:, 4] + np.where(P[:, 2] >= P[:, 3], 0.5 * math.pi, 0.0)
+    dx, dy = prior.eye_offset(P[:, 0], P[:, 1], a, b, minor)
+    return np.stack([dx, dy], axis=1) / (prior.eye_sigma_frac * a)[:, None]
+
+
+# ----------------------------------------------------------------------------------- conic fitting
+
+
+def _normalizer(pts: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Points moved to their mean and scaled to unit RMS radius, and the 3x3 transform used."""
+    mean = pts.sum(axis=0) / len(pts)
+    scale = math.sqrt(float(np.sum((pts - mean) ** 2)) / len(pts)) or 1.0
+    T = np.array([[1.0 / scale, 0.0, -mean[0] / scale], [0.0, 1.0 / scale, -mean[1] / scale], [0.0, 0.0, 1.0]])
+    return (pts - mean) / scale, T
+
+
+def _design(p: FloatArray) -> FloatArray:
+    x, y = p[:, 0], p[:, 1]
+    return np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
+
+
+def _fit_conic(pts: FloatArray, weights: FloatArray) -> FloatArray | None:
+    """Weighted direct least-squares ellipse (Fitzgibbon, in Halir & Flusser's stable form):
+    the 3x3 conic matrix in the points' coordinates, or None if degenerate."""
+    if len(pts) < 5:
+        return None
+    p, T = _normalizer(pts)
+    D = _design(p)
+    S = D.T @ (weights[:, None] * D)
+    S1, S2, S3 = S[:3, :3], S[:3, 3:], S[3:, 3:]
+    try:
+        Tm = -np.linalg.solve(S3, S2.T)
+    except np.linalg.LinAlgError:
+        return None
+    M = S1 + S2 @ Tm
+    _, evecs = np.linalg.eig(np.array([M[2] / 2.0, -M[1], M[0] / 2.0]))
+    evecs = np.real(evecs)
+    idx = np.flatnonzero(4.0 * evecs[0] * evecs[2] - evecs[1] ** 2 > 0)
+    if idx.size == 0:
+        return None
+    A, B, C = evecs[:, idx[0]]
+    D_, E, F = Tm @ evecs[:, idx[0]]
+    conic = np.array([[A, B / 2, D_ / 2], [B / 2, C, E / 2], [D_ / 2, E / 2, F]])
+    return T.T @ conic @ T
+
+
+def _conics_through(q: FloatArray) -> FloatArray:
+    """Conic coefficients (A, B, C, D, E, F) through each set of 5 points ``q`` (H, 5, 2): the
+    member of the pencil of the line pairs (12)(34) and (13)(24) that passes through point 5.
+    Repeated points give the zero conic (no ellipse)."""
+    x, y = q[:, :, 0], q[:, :, 1]
+
+    def line(i: int, j: int) -> tuple[FloatArray, FloatArray, FloatArray]:  # l . (x, y, 1) = 0
+        return y[:, i] - y[:, j], x[:, j] - x[:, i], x[:, i] * y[:, j] - x[:, j] * y[:, i]
+
+    def at5(m: tuple[FloatArray, FloatArray, FloatArray]) -> FloatArray:
+        return m[0] * x[:, 4] + m[1] * y[:, 4] + m[2]
+
+    def pair(m: tuple[FloatArray, ...], n: tuple[FloatArray, ...]) -> FloatArray:  # sym(m n^T)
+        return np.stack([m[0] * n[0], m[0] * n[1] + m[1] * n[0], m[1] * n[1],
+                         m[0] * n[2] + m[2] * n[0], m[1] * n[2] + m[2] * n[1], m[2] * n[2]], axis=1)
+
+    l12, l34, l13, l24 = line(0, 1), line(2, 3), line(0, 2), line(1, 3)
+    f1, f2 = at5(l12) * at5(l34), at5(l13) * at5(l24)
+    return f2[:, None] * pair(l12, l34) - f1[:, None] * pair(l13, l24)
+
+
+def _ransac_conic(pts: FloatArray, wts: FloatArray, threshold: float, iterations: int, prior: _Prior,
+                  rng: np.random.Generator) -> NDArray[np.bool_] | None:
+    """Inlier mask of the best 5-point ellipse hypothesis that the prior admits (weighted MSAC),
+    or None.
+
+    A hypothesis is the conic through 5 random points; distances are first order (Sampson)."""
+    n = len(pts)
+    if n < 5:
+        return None
+    p, T = _normalizer(pts)
+    scale = 1.0 / T[0, 0]
+    thr = threshold / scale
+    D = _design(p)
+    theta = _conics_through(p[rng.integers(0, n, (iterations, 5))])
+    cx, cy, a, b, minor = _conic_params(theta)
+    mean = pts.sum(axis=0) / n
+    ok = prior.admits(cx * scale + mean[0], cy * scale + mean[1], a * scale, b * scale, minor)
+    if not ok.any():
+        return None
+    theta = theta[ok]
+    A, B, C, Dd, E = theta[:, 0], theta[:, 1], theta[:, 2], theta[:, 3], theta[:, 4]
+    x, y = p[:, 0:1], p[:, 1:2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dist = np.abs(D @ theta.T) / np.hypot(2.0 * A * x + B * y + Dd, B * x + 2.0 * C * y + E)
+    dist = np.nan_to_num(dist, nan=np.inf)
+    best = int(np.argmin(wts @ (np.minimum(dist, thr) ** 2 - thr * thr)))
+    return (dist[:, best] < thr) & (wts > 0)
+
+
+def _conic_params(theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Centre, semi-axes (a >= b) and minor-axis angle (rad) of the conics
+    ``A x^2 + B xy + C y^2 + D x + E y + F = 0`` in the rows of ``theta``; NaN where a row is
+    not a real ellipse."""
+    A, B, C, D, E, F = theta.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = B * B - 4.0 * A * C
+        x0 = (2.0 * C * D - B * E) / den
+        y0 = (2.0 * A * E - B * D) / den
+        f0 = A * x0 * x0 + B * x0 * y0 + C * y0 * y0 + D * x0 + E * y0 + F
+        root = np.sqrt(((A - C) / 2.0) ** 2 + (B / 2.0) ** 2)
+        q1, q2 = -f0 / ((A + C) / 2.0 + root), -f0 / ((A + C) / 2.0 - root)
+        real = (den < 0) & (q1 > 0) & (q2 > 0)
+        a = np.where(real, np.sqrt(np.maximum(q1, q2)), np.nan)
+        b = np.where(real, np.sqrt(np.minimum(q1, q2)), np.nan)
+    # the eigenvector of the larger eigenvalue (A + C)/2 + root lies at this angle: the minor
+    # axis when the quadratic part is positive definite, the major one when it is negative
+    minor = 0.5 * np.arctan2(B, A - C) + np.where(A + C > 0, 0.0, 0.5 * math.pi)
+    return x0, y0, a, b, minor
+
+
+def _conic_ellipse(conic: FloatArray | None) -> Ellipse | None:
+    """The shared geometry's ellipse of a conic matrix, or None if it is not a real ellipse."""
+    if conic is None or not np.all(np.isfinite(conic)):
+        return None
+    try:
+        e = conic_to_ellipse(conic)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    return e if all(math.isfinite(v) for v in e) and e.b > 0 else None
