@@ -9,13 +9,11 @@ import argparse
 import time
 from collections.abc import Sequence
 
-from schemas import DecodeError
 from services.arm.backend import ArmBackend, ArmConnectError, apply_commands
 from services.arm.config import ArmConfig
 from services.arm.node import ArmNode
-from services.common.bus import decode_for_topic
 from services.common.errors import BadInput
-from services.common.run import Service, open_service, publish_traced, service_main
+from services.common.run import Service, dispatch, open_service, publish_traced, service_main
 from services.common.stage import stage_parser, stage_settings
 
 
@@ -47,13 +45,7 @@ def control_loop(svc: Service, node: ArmNode, backend: ArmBackend, rate_hz: floa
             item = svc.inbox.get(timeout=wait)
             if item is None:
                 break
-            try:
-                msg = decode_for_topic(item)
-            except DecodeError as exc:
-                svc.counters[f"rejected.{exc.reason}"] += 1
-                svc.log.warning("rejected message on %s: %s", item.topic, exc)
-                continue
-            publish_traced(svc, "arm", node.handle(item.topic, msg, time.time_ns()), item.arrival_ns)
+            dispatch(svc, "arm", node, item)
             urgent = item.topic == "arm/enable"  # an e-stop or disable acts at once, not next tick
         if next_t < time.monotonic() - 5 * period:
             next_t = time.monotonic()  # fell behind (e.g. the machine was busy): do not burst

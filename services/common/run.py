@@ -19,7 +19,15 @@ import msgspec
 import zenoh
 
 from schemas import DecodeError, Header, Health, Message, encode
-from services.common.bus import Inbox, Publisher, config_from_args, decode_for_topic, keys_from_args, subscribe
+from services.common.bus import (
+    Inbox,
+    Publisher,
+    Received,
+    config_from_args,
+    decode_for_topic,
+    keys_from_args,
+    subscribe,
+)
 from services.common.errors import BadInput
 from services.common.topics import Keys
 
@@ -141,27 +149,33 @@ def open_service(name: str, args: argparse.Namespace) -> Iterator[Service]:
                 svc._token.undeclare()
 
 
+def dispatch(svc: Service, stage: str, node: Node, item: Received) -> None:
+    """Decode one received sample (a bad one is rejected with a counted, logged reason), hand it
+    to the node, and publish what it returns with this stage's trace stamp."""
+    try:
+        msg = decode_for_topic(item)
+    except DecodeError as exc:
+        svc.counters[f"rejected.{exc.reason}"] += 1
+        svc.log.warning("rejected message on %s: %s", item.topic, exc)
+        return
+    try:
+        outs = node.handle(item.topic, msg, time.time_ns())
+    except Exception:  # a node bug must not take the service down; count and log it
+        svc.counters["rejected.node_error"] += 1
+        svc.log.exception("node failed on %s seq=%s", item.topic, msg.header.seq)
+        return
+    publish_traced(svc, stage, outs, item.arrival_ns)
+
+
 def run_loop(svc: Service, stage: str, node: Node, tick: Callable[[int], Outputs] | None = None,
              tick_period_s: float = 0.2) -> None:
-    """Receive, decode (rejecting bad messages with a counted reason), handle, trace, publish."""
+    """Receive, dispatch, and (optionally) tick until stopped."""
     svc.ready()
     next_tick = time.monotonic()
     while not svc.stop.is_set():
         item = svc.inbox.get(timeout=tick_period_s if tick is None else max(0.0, next_tick - time.monotonic()))
         if item is not None:
-            try:
-                msg = decode_for_topic(item)
-            except DecodeError as exc:
-                svc.counters[f"rejected.{exc.reason}"] += 1
-                svc.log.warning("rejected message on %s: %s", item.topic, exc)
-                continue
-            try:
-                outs = node.handle(item.topic, msg, time.time_ns())
-            except Exception:  # a node bug must not take the service down; count and log it
-                svc.counters["rejected.node_error"] += 1
-                svc.log.exception("node failed on %s seq=%s", item.topic, msg.header.seq)
-                continue
-            publish_traced(svc, stage, outs, item.arrival_ns)
+            dispatch(svc, stage, node, item)
         if tick is not None and time.monotonic() >= next_tick:
             next_tick = time.monotonic() + tick_period_s
             publish_traced(svc, stage, tick(time.time_ns()), None)
