@@ -25,6 +25,11 @@ test: venv
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests: that is a failure here"; exit 1; fi; \
 	exit $$rc
 
+# this issue's suite alone: three machines as network namespaces over mutual TLS, faults, fuzzed
+# decoders. Needs root (CI runs as root); the fixtures apt-get install iproute2 / openssl if missing.
+test-distributed: venv
+	$(PY) -m pytest -q tests/test_distributed_*.py tests/test_fuzz_*.py
+
 test-fast: venv
 	$(PY) -m pytest -q -m "not slow"
 

@@ -1,4 +1,4 @@
-"""``irisnav bench {transport,pipeline,arm}``: commands that print figures (and --json OUT)."""
+"""``irisnav bench {transport,pipeline,arm,recorder,faults}``: commands that print figures (and --json OUT)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ BENCHES = {
     "pipeline": "irisnav.bench.pipeline",
     "arm": "irisnav.bench.arm",
     "recorder": "irisnav.bench.recorder",
+    "faults": "irisnav.bench.faults",
 }
 
 

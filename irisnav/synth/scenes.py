@@ -8,6 +8,11 @@ The paper's experiments (1920x1080 at about 100 mm, 640x360 at about 50 mm, the 
 degrees about the camera's y axis over 300 frames at 30 Hz, and the same after a 30 degree turn about x) are
 ``paper1080``, ``paper360`` and ``tilt1080``: a full model eyeball lying on a blue surgical drape (the paper used an
 eye model, so no eyelids), lit from above the camera, with a mild lighting drift and a soft shadow crossing it.
+
+The closed-loop arm scenarios (:data:`ARM_SCENARIOS`, :func:`get_arm_scenario`) are scenes too: their world is the
+eye rig's frame, with a reference camera at the origin looking along +z at the eye 210 mm away, and the eye turning
+about the rig's x axis (the paper's motor axis, "the world x axis"). :class:`ArmScenario` adds where the arm's
+camera starts in that frame and, for the step protocol, the :class:`EyeSteps` schedule the arm benchmark measures.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from irisnav.synth.model import (
     EyeState,
     rot_x,
     rot_y,
+    rot_z,
     rotation_between,
 )
 from irisnav.synth.render import render
@@ -274,6 +280,181 @@ def _arm1080() -> Scene:
                  pitch_sweep(), PAPER_LOOK, paper_lighting, seed=1084)
 
 
+# ------------------------------------------------------------------------------------- closed-loop arm scenarios
+
+ARM_FPS = 20.0
+ARM_STANDOFF_MM = 210.0
+#: 640x480 with a long lens: the iris is ~84 px across at the 210 mm stand-off (see ``arm_camera``)
+ARM_FX = 1500.0
+
+
+def arm_camera() -> Intrinsics:
+    """The arm scenarios' camera: small frames (cheap to render, send and detect at 20 frames/s on two cores) with
+    a focal length that keeps the iris ~84 px across at 210 mm, as large as in the paper's 1080p protocol."""
+    return Intrinsics(width=640, height=480, fx=ARM_FX, fy=ARM_FX, cx=319.5, cy=239.5)
+
+
+def smoothstep(u: float) -> float:
+    u = min(1.0, max(0.0, u))
+    return u * u * (3.0 - 2.0 * u)
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of :class:`EyeSteps`: the eye ramps from ``from_deg`` to ``eye_deg`` over ``[start_s, ramp_end_s]``
+    and holds until ``end_s`` (scenario seconds)."""
+
+    eye_deg: float
+    from_deg: float
+    start_s: float
+    ramp_end_s: float
+    end_s: float
+
+
+@dataclass(frozen=True)
+class EyeSteps:
+    """The paper's protocol: the eye's turn about the world x axis, held at each angle of ``angles_deg`` in turn.
+
+    The eye rests at ``start_deg`` for ``acquire_s`` (the arm acquires it), then for every angle ramps there at
+    ``ramp_deg_s`` on average (a smoothstep, like a motor; an instant jump of 10 degrees would move the arm's target
+    by ~38 mm, which the arm refuses as a jump) and holds for ``hold_s``.
+    """
+
+    angles_deg: tuple[float, ...]
+    hold_s: float
+    acquire_s: float = 3.0
+    ramp_deg_s: float = 20.0
+    start_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.angles_deg:
+            raise SynthError("EyeSteps.angles_deg is empty")
+        if self.hold_s <= 0 or self.acquire_s < 0 or self.ramp_deg_s <= 0:
+            raise SynthError(f"EyeSteps needs hold_s > 0, acquire_s >= 0, ramp_deg_s > 0: {self}")
+
+    def steps(self) -> list[Step]:
+        out, t, prev = [], self.acquire_s, self.start_deg
+        for angle in self.angles_deg:
+            ramp = abs(angle - prev) / self.ramp_deg_s
+            out.append(Step(angle, prev, t, t + ramp, t + ramp + self.hold_s))
+            t, prev = t + ramp + self.hold_s, angle
+        return out
+
+    @property
+    def duration_s(self) -> float:
+        return self.steps()[-1].end_s
+
+    def angle_at(self, t_s: float) -> float:
+        angle = self.start_deg
+        for s in self.steps():
+            if t_s < s.start_s:
+                break
+            angle = s.from_deg + (s.eye_deg - s.from_deg) * smoothstep(
+                (t_s - s.start_s) / max(s.ramp_end_s - s.start_s, 1e-9))
+        return angle
+
+
+@dataclass(frozen=True)
+class EyeSweep:
+    """The continuous version: ``amplitude_deg * sin(2 pi (t - acquire_s) / period_s)`` after a rest at 0."""
+
+    amplitude_deg: float
+    period_s: float
+    cycles: int = 2
+    acquire_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.period_s <= 0 or self.cycles < 1 or self.acquire_s < 0:
+            raise SynthError(f"EyeSweep needs period_s > 0, cycles >= 1, acquire_s >= 0: {self}")
+
+    @property
+    def duration_s(self) -> float:
+        return self.acquire_s + self.cycles * self.period_s
+
+    def angle_at(self, t_s: float) -> float:
+        if t_s <= self.acquire_s:
+            return 0.0
+        return self.amplitude_deg * math.sin(2.0 * math.pi * (t_s - self.acquire_s) / self.period_s)
+
+
+@dataclass(frozen=True, eq=False)
+class ArmScenario:
+    """A closed-loop scene: the eye rig (``scene``'s world frame), where the arm's camera starts in it, and the
+    eye's motion. Frame ``i`` is at scenario time ``i / scene.fps`` seconds.
+
+    ``camera_start_mm`` / ``camera_start_deg`` place the arm's initial camera in the rig frame (position, and
+    fixed-axis x, y, z rotations of its optical axis): a little off the reference camera, so the arm has to move;
+    only the optical axis counts (the arm's camera keeps its own roll).
+    """
+
+    scene: Scene
+    motion: EyeSteps | EyeSweep | None
+    camera_start_mm: tuple[float, float, float] = (5.0, -4.0, -15.0)
+    camera_start_deg: tuple[float, float, float] = (2.0, 0.0, 0.0)
+    standoff_mm: float = ARM_STANDOFF_MM
+
+    def T_world_camera_start(self) -> F64:
+        """The arm's initial camera pose in the rig frame (camera -> rig)."""
+        rx, ry, rz = self.camera_start_deg
+        T = np.eye(4)
+        T[:3, :3] = rot_z(rz) @ rot_y(ry) @ rot_x(rx)
+        T[:3, 3] = self.camera_start_mm
+        return T
+
+    def eye_deg(self, i: int) -> float:
+        """The eye's turn about the rig's x axis in frame ``i`` (from the rendered gaze)."""
+        g = self.scene.spec(i).eye.gaze
+        return math.degrees(math.atan2(float(g[1]), float(-g[2])))
+
+
+def _arm_scene(name: str, description: str, motion: EyeSteps | EyeSweep, seed: int) -> Scene:
+    frames = round(motion.duration_s * ARM_FPS) + 1
+    span_s = (frames - 1) / ARM_FPS
+
+    def gaze(t: float) -> F64:
+        return rot_x(motion.angle_at(t * span_s)) @ FACING
+
+    return Scene(name, description, arm_camera(), _eyeball_at(ARM_STANDOFF_MM), gaze, PAPER_LOOK, paper_lighting,
+                 frames=frames, fps=ARM_FPS, seed=seed)
+
+
+PAPER_ARM_ANGLES = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
+
+
+def _arm640steps() -> ArmScenario:
+    motion = EyeSteps(PAPER_ARM_ANGLES, hold_s=4.5, acquire_s=4.0)
+    return ArmScenario(_arm_scene("arm640steps", "closed loop, the paper's arm protocol: eye turned about the world "
+                                  "x axis to -30..+30 deg, held at 10 deg steps, 640x480", motion, 640), motion)
+
+
+def _arm640short() -> ArmScenario:
+    motion = EyeSteps((10.0, -10.0), hold_s=3.5, acquire_s=3.0)
+    return ArmScenario(_arm_scene("arm640short", "closed loop, short: eye held at 0, +10 and -10 deg about the world "
+                                  "x axis, 640x480 (tests)", motion, 641), motion)
+
+
+def _arm640sweep() -> ArmScenario:
+    motion = EyeSweep(amplitude_deg=30.0, period_s=20.0, cycles=2)
+    return ArmScenario(_arm_scene("arm640sweep", "closed loop, continuous: eye swinging -30..+30 deg about the world "
+                                  "x axis (20 s period, loops seamlessly), 640x480", motion, 642), motion)
+
+
+#: the closed-loop scenarios (``synthetic-arm:NAME`` in capture); values build a fresh :class:`ArmScenario`
+ARM_SCENARIOS: dict[str, Callable[[], ArmScenario]] = {
+    "arm640steps": _arm640steps,
+    "arm640short": _arm640short,
+    "arm640sweep": _arm640sweep,
+    "arm1080": lambda: ArmScenario(_arm1080(), None),
+}
+
+
+def get_arm_scenario(name: str) -> ArmScenario:
+    """The closed-loop scenario called ``name``; raises SynthError naming the known ones otherwise."""
+    if name not in ARM_SCENARIOS:
+        raise SynthError(f"unknown closed-loop scenario {name!r}; known: {', '.join(ARM_SCENARIOS)}")
+    return ARM_SCENARIOS[name]()
+
+
 #: every named scene; values build a fresh :class:`Scene` (textures are made on first use)
 SCENES: dict[str, Callable[[], Scene]] = {
     "paper1080": _paper1080,
@@ -285,6 +466,9 @@ SCENES: dict[str, Callable[[], Scene]] = {
     "offcentre1080": _offcentre1080,
     "darkiris720": _darkiris720,
     "arm1080": _arm1080,
+    "arm640steps": lambda: _arm640steps().scene,
+    "arm640short": lambda: _arm640short().scene,
+    "arm640sweep": lambda: _arm640sweep().scene,
 }
 
 

@@ -36,6 +36,14 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_gaze_angle_deg: float = 60.0
     min_eye_distance_mm: float = 120.0
     max_eye_distance_mm: float = 450.0
+    # the pose's two-fold ambiguity: take the pose's normal or its mirror image (the circle pose's other solution),
+    # whichever puts the eyeball centre nearer where it has been in the base frame (an eye turns about a centre
+    # that stays put), if nearer by eyeball_margin_mm; the centre is tracked with time constant eyeball_tau_s and
+    # forgotten after eyeball_reset_s without a pose or at a new enable
+    eyeball_tracking: bool = True
+    eyeball_tau_s: float = 1.0
+    eyeball_margin_mm: float = 0.2
+    eyeball_reset_s: float = 1.0
     # geometry limits
     workspace_min_mm: Vec3 = (-700.0, -700.0, -100.0)
     workspace_max_mm: Vec3 = (700.0, 700.0, 900.0)
@@ -65,9 +73,10 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         for name in ("standoff_mm", "control_rate_hz", "state_rate_hz", "v_max_mm_s", "w_max_deg_s",
                      "a_max_mm_s2", "alpha_max_deg_s2", "stale_ms", "min_eye_distance_mm", "max_jump_mm",
                      "max_jump_deg", "connect_timeout_s", "call_timeout_s", "reconnect_initial_s",
-                     "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2"):
+                     "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2",
+                     "eyeball_tau_s", "eyeball_reset_s"):
             _positive(name, getattr(self, name))
-        for name in ("smoothing_tau_s", "step_min_mm", "step_min_deg"):
+        for name in ("smoothing_tau_s", "step_min_mm", "step_min_deg", "eyeball_margin_mm"):
             _non_negative(name, getattr(self, name))
         _in_range("min_confidence", self.min_confidence, 0.0, 1.0)
         _in_range("max_gaze_angle_deg", self.max_gaze_angle_deg, 0.0, 90.0)

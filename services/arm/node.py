@@ -12,7 +12,10 @@ Rules (see :mod:`services.arm.safety` for their names):
   reset only by a new enable, so an operator acknowledges a large move);
 - with no accepted pose for ``stale_ms`` the arm stops; ``ArmState.limit`` then names the last
   rejection reason, or ``stale_pose``;
-- the commanded pose moves towards the smoothed target within the speed/acceleration limits.
+- the commanded pose moves towards the smoothed target within the speed/acceleration limits;
+- the pose's normal may be the circle pose's mirror solution (a wrong ambiguity pick): the node tracks the eyeball
+  centre in the base frame (it stays put while the eye turns and the camera moves) and takes the mirror normal
+  when that puts the eyeball centre clearly nearer the tracked one (``ambiguity_flipped``).
 """
 
 from __future__ import annotations
@@ -37,11 +40,13 @@ from services.arm.core import (
     Motion,
     at_rest,
     eye_in_base,
+    eyeball_in_base,
     gaze_error,
     in_box,
     interpolate,
     is_finite_pose,
     limit_step,
+    mirror_normal,
     pose_delta,
     pose_to_msg,
     tcp_target,
@@ -70,6 +75,7 @@ class ArmNode:
         self.estop = False
         self._eye: EyeInBase | None = None
         self._eye_ns: int | None = None
+        self._eyeball: tuple[int, FloatArray] | None = None  # (when, where): the tracked eyeball centre in base
         self._target: FloatArray | None = None  # last accepted target TCP
         self._goal: FloatArray | None = None  # the smoothed target the arm heads for
         self._acquired = False  # a target was accepted since the last enable
@@ -110,7 +116,7 @@ class ArmNode:
             self.counters["estop"] += 1
             log.warning("arm: E-STOP%s: motion stopped, latched until the next enable", who)
         elif msg.enable:
-            self.estop, self.enabled, self._acquired = False, True, False
+            self.estop, self.enabled, self._acquired, self._eyeball = False, True, False, None
             self.counters["enabled"] += 1
             log.info("arm: motion enabled%s", who)
         else:
@@ -126,13 +132,17 @@ class ArmNode:
             return self._reject(safety.NO_ARM_STATE, "eye pose rejected: no arm state yet")
         assert eye.center_mm is not None and eye.normal is not None  # check_eye guarantees both
         T_base_tcp = self._tcp_at(eye.header.stamp_ns)
-        eye_b = eye_in_base(T_base_tcp @ self.T_tcp_cam, np.array(eye.center_mm), np.array(eye.normal))
+        T_base_cam = T_base_tcp @ self.T_tcp_cam
+        center = np.array(eye.center_mm)
+        normal, eyeball = self._resolve_ambiguity(eye, T_base_cam, center, np.array(eye.normal), now_ns)
+        eye_b = eye_in_base(T_base_cam, center, normal)
         target = tcp_target(eye_b, T_base_tcp, self.T_tcp_cam, self.cfg.standoff_mm)
         reference = self._target if self.enabled and self._acquired else None
         reason = safety.check_target(target, eye_b, reference, self.cfg, self.T_tcp_cam)
         if reason:
             return self._reject(reason, f"target from eye pose seq={eye.header.seq} rejected: {reason}")
         self._eye, self._eye_ns, self._target = eye_b, now_ns, target
+        self._track_eyeball(eyeball, now_ns)
         self._last_reject = self._last_logged = ""
         if self._goal is None or not self._acquired:
             self._goal = target
@@ -141,6 +151,42 @@ class ArmNode:
         self.counters["published.arm/target"] += 1
         header = Header(eye.header.seq, eye.header.stamp_ns, self.cfg.base_frame, eye.header.trace)
         return [("arm/target", ArmTarget(header=header, tcp=pose_to_msg(target), source_seq=eye.header.seq))]
+
+    def _resolve_ambiguity(self, eye: EyePose, T_base_cam: FloatArray, center: FloatArray, normal: FloatArray,
+                           now_ns: int) -> tuple[FloatArray, FloatArray | None]:
+        """The pose's normal or its mirror solution, whichever puts the eyeball centre (base frame) nearer the
+        tracked one by ``eyeball_margin_mm``; and that eyeball centre (None when not tracking)."""
+        if not self.cfg.eyeball_tracking or eye.eyeball_center_mm is None:
+            return normal, None
+        depth = float(np.linalg.norm(center - np.array(eye.eyeball_center_mm)))
+        if not 1.0 <= depth <= 30.0:  # not an eyeball behind an iris: nothing to go by
+            return normal, None
+        own = eyeball_in_base(T_base_cam, center, normal, depth)
+        ref = self._tracked_eyeball(now_ns)
+        if ref is None:
+            return normal, own
+        mirror = mirror_normal(center, normal)
+        other = eyeball_in_base(T_base_cam, center, mirror, depth)
+        if float(np.linalg.norm(other - ref)) + self.cfg.eyeball_margin_mm < float(np.linalg.norm(own - ref)):
+            self.counters["ambiguity_flipped"] += 1
+            return mirror, other
+        return normal, own
+
+    def _tracked_eyeball(self, now_ns: int) -> FloatArray | None:
+        if self._eyeball is None or now_ns - self._eyeball[0] > self.cfg.eyeball_reset_s * 1e9:
+            return None
+        return self._eyeball[1]
+
+    def _track_eyeball(self, eyeball: FloatArray | None, now_ns: int) -> None:
+        if eyeball is None:
+            return
+        ref = self._tracked_eyeball(now_ns)
+        if ref is None:
+            self._eyeball = (now_ns, eyeball)
+            return
+        assert self._eyeball is not None
+        alpha = 1.0 - math.exp(-max(0.0, now_ns - self._eyeball[0]) / (self.cfg.eyeball_tau_s * 1e9))
+        self._eyeball = (now_ns, ref + alpha * (eyeball - ref))
 
     def _reject(self, reason: str, text: str) -> Outgoing:
         self.counters[f"rejected.{reason}"] += 1

@@ -8,10 +8,10 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from schemas import CameraCalibration, EyePose, IrisFit, Regions
+from schemas import ArmState, CameraCalibration, DecodeError, EyePose, IrisFit, Regions
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
-from services.capture.sources import Source, open_source
+from services.capture.sources import ArmFollower, Source, open_source
 from services.capture.synthetic import truth_message
 from services.common.bus import add_bus_args, decode_for_topic
 from services.common.calibration import CalibrationError, parse_calibration
@@ -22,7 +22,8 @@ from services.common.settings import load_settings
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.capture", description=__doc__)
-    p.add_argument("--source", help="video:PATH | images:DIR | camera:INDEX|URL | synthetic:SCENE")
+    p.add_argument("--source", help="video:PATH | images:DIR | camera:INDEX|URL | synthetic:SCENE | "
+                   "synthetic-arm:SCENARIO (closed loop: follows arm/state)")
     p.add_argument("--calibration", help="camera calibration: ROS camera_info YAML or OpenCV YAML/JSON")
     p.add_argument("--rate", type=float, help="frames/s (default: the source's own; 0: as fast as possible)")
     p.add_argument("--ack", help="lockstep: wait for this topic (e.g. eye) to echo each frame's seq")
@@ -72,10 +73,36 @@ def _wait_ack(svc: Service, seq: int, timeout_s: float) -> bool:
     return False
 
 
+def _follow_arm(svc: Service, source: ArmFollower, wait_s: float) -> bool:
+    """Hand the newest arm/state to a closed-loop source; until it has one, wait up to ``wait_s`` for it."""
+    deadline = time.monotonic() + wait_s
+    while not svc.stop.is_set():
+        wait = 0.0 if source.following else deadline - time.monotonic()
+        if wait < 0:
+            return False
+        item = svc.inbox.get(timeout=wait)
+        if item is None:
+            if source.following:
+                return True
+            continue
+        try:
+            msg = decode_for_topic(item)
+        except DecodeError as exc:
+            svc.counters[f"rejected.{exc.reason}"] += 1
+            svc.log.warning("rejected message on %s: %s", item.topic, exc)
+            continue
+        if isinstance(msg, ArmState):
+            source.follow(msg)
+    return source.following
+
+
 def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) -> None:
     rate = cfg.rate if cfg.rate is not None else (source.fps or 0.0)
     period = 1.0 / rate if rate > 0 else 0.0
     media_rate = source.fps or rate or 30.0
+    follower = source if isinstance(source, ArmFollower) else None
+    if follower is not None:
+        svc.subscribe("arm/state", "latest")
     if cfg.ack:
         svc.subscribe(cfg.ack, "queue")
     svc.ready()
@@ -87,13 +114,18 @@ def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) 
     svc.log.info("streaming %s at %s", source.name, f"{rate:g} frames/s" if period else "full speed")
     next_t = time.monotonic()
     while not svc.stop.is_set() and not (cfg.frames and node.seq >= cfg.frames):
+        if follower is not None and not _follow_arm(svc, follower, cfg.wait_alive_s):
+            if svc.stop.is_set():
+                break
+            raise BadInput(f"no camera pose on arm/state after {cfg.wait_alive_s:.0f} s: is the arm running?")
         frame = source.read()
         if frame is None:
             if cfg.loop and source.rewind():
                 continue
             break
         wall = time.time_ns()
-        stamp = wall if cfg.stamp == "wall" else round(node.seq * 1e9 / media_rate)
+        exposure = getattr(source, "last_stamp_ns", None)  # a source that knows when its frame was taken
+        stamp = (exposure or wall) if cfg.stamp == "wall" else round(node.seq * 1e9 / media_rate)
         outs = node.frame(frame, stamp)
         truth = getattr(source, "last_truth", None)
         if truth is not None:
@@ -116,6 +148,9 @@ def body(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in names}
     cfg = load_settings(CaptureConfig, args.config, overrides, section="capture")
     source = open_source(cfg.source)
+    if cfg.ack and isinstance(source, ArmFollower):
+        source.close()
+        raise BadInput("--ack cannot be used with a closed-loop source (synthetic-arm:...), which follows arm/state")
     calibration = load_calibration(cfg.calibration) if cfg.calibration else source.calibration
     try:
         node = CaptureNode(cfg, calibration)

@@ -1,4 +1,6 @@
-"""Frame sources: ``video:PATH``, ``images:DIR``, ``camera:INDEX|URL``, ``synthetic:SCENE``, ``pattern:WxH``.
+"""Frame sources: ``video:PATH``, ``images:DIR``, ``camera:INDEX|URL``, ``synthetic:SCENE``, ``pattern:WxH``, and
+``synthetic-arm:SCENARIO`` (closed-loop simulation: renders what the camera on the arm sees, see
+:mod:`services.capture.closedloop`).
 
 Opening a source checks it can deliver a first frame, so a missing or unreadable input is one
 clear :class:`BadInput` naming it, before anything is published.
@@ -8,12 +10,12 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Protocol, cast
+from typing import Protocol, cast, runtime_checkable
 
 import cv2
 import numpy as np
 
-from schemas import CameraCalibration
+from schemas import ArmState, CameraCalibration
 from services.common.errors import BadInput
 from services.common.images import Frame
 
@@ -37,6 +39,17 @@ class Source(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class ArmFollower(Protocol):
+    """A source whose view depends on the arm: the shell hands it every ``arm/state`` and reads frames only once it
+    is ``following``."""
+
+    @property
+    def following(self) -> bool: ...
+
+    def follow(self, state: ArmState) -> None: ...
 
 
 class VideoSource:
@@ -143,7 +156,8 @@ class PatternSource:
 def open_source(spec: str) -> Source:
     kind, _, arg = spec.partition(":")
     if not arg:
-        raise BadInput(f"source {spec!r} must be video:PATH, images:DIR, camera:INDEX|URL or synthetic:SCENE")
+        raise BadInput(f"source {spec!r} must be video:PATH, images:DIR, camera:INDEX|URL, synthetic:SCENE "
+                       "or synthetic-arm:SCENARIO")
     if kind == "video":
         p = Path(arg)
         if not p.is_file():
@@ -160,4 +174,8 @@ def open_source(spec: str) -> Source:
         from services.capture.synthetic import SyntheticSource
 
         return SyntheticSource(arg)
-    raise BadInput(f"unknown source kind {kind!r} in {spec!r} (video, images, camera, synthetic)")
+    if kind == "synthetic-arm":
+        from services.capture.closedloop import ArmFollowingSource
+
+        return ArmFollowingSource(arg)
+    raise BadInput(f"unknown source kind {kind!r} in {spec!r} (video, images, camera, synthetic, synthetic-arm)")

@@ -39,12 +39,50 @@ def add_bus_args(parser: argparse.ArgumentParser) -> None:
                    help="a zenoh JSON5 config file; flags given here override it")
     g.add_argument("--lease-ms", type=int, default=None,
                    help="liveliness lease: a frozen peer is noticed after this long (zenoh default 10000)")
+    g.add_argument("--tls-ca", dest="tls_ca", default=None, metavar="CA.crt",
+                   help="mutual TLS: the certificate authority every peer's certificate must chain to")
+    g.add_argument("--tls-cert", dest="tls_cert", default=None, metavar="NAME.crt",
+                   help="mutual TLS: this service's certificate (its CN is the identity access control sees)")
+    g.add_argument("--tls-key", dest="tls_key", default=None, metavar="NAME.key", help="mutual TLS: its private key")
     g.add_argument("--cell", default="or1", help="operating room / rig name (key prefix)")
     g.add_argument("--camera", default="cam0", help="camera name (key prefix)")
 
 
+@dataclass(frozen=True)
+class TlsFiles:
+    """Mutual TLS material: the CA, this service's certificate and key (PEM files)."""
+
+    ca: str
+    cert: str
+    key: str
+
+    def fields(self) -> dict[str, str | bool]:
+        """``transport/link/tls`` settings: the same identity when connecting and when listening."""
+        for what, path in (("--tls-ca", self.ca), ("--tls-cert", self.cert), ("--tls-key", self.key)):
+            if not Path(path).is_file():
+                raise BadInput(f"{what} file {path} does not exist")
+        return {"root_ca_certificate": self.ca, "enable_mtls": True,
+                "connect_certificate": self.cert, "connect_private_key": self.key,
+                "listen_certificate": self.cert, "listen_private_key": self.key}
+
+
+def tls_from_args(args: argparse.Namespace) -> TlsFiles | None:
+    """The ``--tls-*`` files, all three or none (None: the zenoh config file decides)."""
+    ca, cert, key = (getattr(args, f"tls_{k}", None) for k in ("ca", "cert", "key"))
+    if not (ca or cert or key):
+        return None
+    if not (ca and cert and key):
+        missing = [flag for flag, v in (("--tls-ca", ca), ("--tls-cert", cert), ("--tls-key", key)) if not v]
+        raise BadInput(f"mutual TLS needs --tls-ca, --tls-cert and --tls-key; missing {', '.join(missing)}")
+    return TlsFiles(ca, cert, key)
+
+
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 1.5}
+
+
 def zenoh_config(mode: str | None = None, connect: list[str] | None = None, listen: list[str] | None = None,
-                 config_file: str | None = None, lease_ms: int | None = None) -> zenoh.Config:
+                 config_file: str | None = None, lease_ms: int | None = None,
+                 tls: TlsFiles | None = None) -> zenoh.Config:
     if config_file:
         if not Path(config_file).is_file():
             raise BadInput(f"zenoh config file {config_file} does not exist")
@@ -55,6 +93,9 @@ def zenoh_config(mode: str | None = None, connect: list[str] | None = None, list
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
+        # a lost router is retried every 0.25-1 s (zenoh's default backs off to 4 s), so a
+        # restarted router has the pipeline back within a few seconds
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     if connect:
@@ -64,11 +105,15 @@ def zenoh_config(mode: str | None = None, connect: list[str] | None = None, list
     if lease_ms:
         conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
         conf.insert_json5("transport/link/tx/keep_alive", "4")
+    if tls is not None:
+        for key, value in tls.fields().items():  # one field at a time: the file's other tls settings stay
+            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return conf
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    return zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config, args.lease_ms)
+    return zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config, args.lease_ms,
+                        tls_from_args(args))
 
 
 def keys_from_args(args: argparse.Namespace) -> Keys:
@@ -223,5 +268,5 @@ def decode_for_topic(item: Received) -> Message:
     return msg
 
 
-__all__ = ["DecodeError", "Inbox", "Publisher", "Received", "add_bus_args", "config_from_args",
-           "decode_for_topic", "keys_from_args", "subscribe", "zenoh_config"]
+__all__ = ["DecodeError", "Inbox", "Publisher", "Received", "TlsFiles", "add_bus_args", "config_from_args",
+           "decode_for_topic", "keys_from_args", "subscribe", "tls_from_args", "zenoh_config"]

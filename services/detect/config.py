@@ -1,0 +1,43 @@
+"""Settings of the detect stage."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import msgspec
+
+SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "irisnav_yolo.onnx"
+
+
+class DetectConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """``model`` empty means the shipped model (found next to this package, not in the working directory)."""
+
+    model: str = ""
+    conf_threshold: float = 0.25
+    iou_threshold: float = 0.5
+    intra_op_threads: int = 1
+    max_detections: int = 100
+    crop_margin: float = 0.35
+    keep_all: bool = False
+    default_imgsz: int = 640
+
+    def model_path(self) -> Path:
+        return Path(self.model).expanduser() if self.model else SHIPPED_MODEL
+
+    def validate(self) -> None:
+        def bad(field: str, why: str) -> ValueError:
+            return ValueError(f"detect config {field}={getattr(self, field)!r}: {why}")
+
+        for field in ("conf_threshold", "iou_threshold"):
+            v = getattr(self, field)
+            if not (math.isfinite(v) and 0.0 < v < 1.0):
+                raise bad(field, "must lie in (0, 1)")
+        if not 1 <= self.intra_op_threads <= 64:
+            raise bad("intra_op_threads", "must be 1..64")
+        if self.max_detections < 1:
+            raise bad("max_detections", "must be >= 1")
+        if not (math.isfinite(self.crop_margin) and 0.0 <= self.crop_margin <= 5.0):
+            raise bad("crop_margin", "must lie in [0, 5] (a fraction of the iris box size)")
+        if self.default_imgsz < 32 or self.default_imgsz % 32:
+            raise bad("default_imgsz", "must be a multiple of 32, >= 32")

@@ -1,0 +1,135 @@
+"""The detect stage as a state machine: frames in, one Regions (boxes + eye crop) out per frame."""
+
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from schemas import Box, CameraCalibration, CompressedImage, Crop, Message, RawImage, Regions
+from services.detect.config import DetectConfig
+from services.detect.core import Detection, Detector, choose_eye, eye_region_crop
+
+log = logging.getLogger("irisnav.detect")
+
+Outputs = list[tuple[str, Message]]
+
+
+class FrameDetector(Protocol):
+    names: dict[int, str]
+    iris_id: int
+    sclera_id: int
+
+    def detect(self, bgr: NDArray[np.uint8]) -> list[Detection]: ...
+
+
+class BadFrame(ValueError):
+    """A frame that cannot be used; ``reason`` is the counter suffix."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def open_detector(config: DetectConfig) -> Detector:
+    """The onnxruntime detector the config names (ModelError, a ValueError, if it cannot be used)."""
+    return Detector(config.model_path(), conf=config.conf_threshold, iou=config.iou_threshold,
+                    intra_op_threads=config.intra_op_threads, max_det=config.max_detections,
+                    default_imgsz=config.default_imgsz)
+
+
+def raw_to_bgr(msg: RawImage) -> NDArray[np.uint8]:
+    """A RawImage as an H x W x 3 BGR array (mono8 is expanded); BadFrame if its bytes do not fit its size."""
+    channels = 3 if msg.encoding == "bgr8" else 1
+    if msg.width <= 0 or msg.height <= 0 or msg.step < msg.width * channels:
+        raise BadFrame("bad_size", f"frame seq {msg.header.seq}: size {msg.width}x{msg.height} step {msg.step} "
+                                   f"is not a valid {msg.encoding} image")
+    if len(msg.data) != msg.step * msg.height:
+        raise BadFrame("bad_size", f"frame seq {msg.header.seq}: {len(msg.data)} bytes, expected step*height = "
+                                   f"{msg.step}*{msg.height} = {msg.step * msg.height}")
+    rows = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)
+    img = rows[:, : msg.width * channels].reshape(msg.height, msg.width, channels)
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), dtype=np.uint8) if channels == 1 else img
+
+
+def compressed_to_bgr(msg: CompressedImage) -> NDArray[np.uint8]:
+    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR) if msg.data else None
+    if img is None:
+        raise BadFrame("bad_image", f"frame seq {msg.header.seq}: {msg.format} data ({len(msg.data)} bytes) "
+                                    f"does not decode")
+    return np.asarray(img, dtype=np.uint8)
+
+
+def to_box(d: Detection, names: dict[int, str]) -> Box:
+    """A published box, in the project's pixel convention (pixel centres at integers, geometry.py): the
+    model's boxes have pixel i spanning [i, i+1) (as Ultralytics'), so shift by half a pixel."""
+    return Box(label=names.get(d.class_id, str(d.class_id)), class_id=d.class_id, score=d.score,
+               x0=d.x0 - 0.5, y0=d.y0 - 0.5, x1=d.x1 - 0.5, y1=d.y1 - 0.5)
+
+
+class DetectNode:
+    """Handles ``camera_info`` (remembers the frame size) and ``image`` (-> ``regions``)."""
+
+    def __init__(self, config: DetectConfig, detector: FrameDetector) -> None:
+        config.validate()
+        self.config = config
+        self.detector = detector
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.expected_size: tuple[int, int] | None = None
+
+    def handle(self, topic: str, msg: Message, now_ns: int) -> Outputs:
+        self.counters[f"received.{topic}"] += 1
+        if topic == "camera_info" and isinstance(msg, CameraCalibration):
+            self.expected_size = (msg.width, msg.height)
+            return []
+        if topic == "image" and isinstance(msg, RawImage | CompressedImage):
+            return self._frame(msg)
+        return self._reject("unexpected", f"{type(msg).__name__} on topic {topic!r} is not handled by detect")
+
+    def _reject(self, reason: str, text: str) -> Outputs:
+        self.counters[f"rejected.{reason}"] += 1
+        log.warning("rejected (%s): %s", reason, text)
+        return []
+
+    def _frame(self, msg: RawImage | CompressedImage) -> Outputs:
+        try:
+            img = raw_to_bgr(msg) if isinstance(msg, RawImage) else compressed_to_bgr(msg)
+            self._check_size(msg, img)
+        except BadFrame as exc:
+            return self._reject(exc.reason, str(exc))
+        try:
+            dets = self.detector.detect(img)
+        except Exception as exc:  # a model failure must not take the stage down; counted and logged
+            return self._reject("inference", f"frame seq {msg.header.seq}: detector failed: {exc}")
+        regions = self._regions(msg, img, dets)
+        self.counters["published.regions"] += 1
+        found = any(b.class_id == self.detector.iris_id for b in regions.boxes)
+        self.counters["found.iris" if found else "found.none"] += 1
+        return [("regions", regions)]
+
+    def _check_size(self, msg: RawImage | CompressedImage, img: NDArray[np.uint8]) -> None:
+        size = (img.shape[1], img.shape[0])
+        if self.expected_size is not None and size != self.expected_size:
+            w, h = self.expected_size
+            raise BadFrame("size_mismatch", f"frame seq {msg.header.seq} is {size[0]}x{size[1]} but camera_info "
+                                            f"says {w}x{h}")
+
+    def _regions(self, msg: RawImage | CompressedImage, img: NDArray[np.uint8], dets: list[Detection]) -> Regions:
+        d = self.detector
+        iris, sclera = choose_eye(dets, d.iris_id, d.sclera_id)
+        chosen = [x for x in (iris, sclera) if x is not None]
+        if self.config.keep_all:
+            chosen += [x for x in dets if x not in chosen]
+        h, w = img.shape[:2]
+        rect = eye_region_crop((w, h), iris, sclera, self.config.crop_margin)
+        crop = None
+        if rect is not None:
+            x0, y0, x1, y1 = rect
+            pixels = np.ascontiguousarray(img[y0:y1, x0:x1])
+            crop = Crop(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, encoding="bgr8", data=pixels.tobytes())
+        return Regions(header=msg.header, image_width=w, image_height=h,
+                       boxes=tuple(to_box(x, d.names) for x in chosen), crop=crop)

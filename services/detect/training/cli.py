@@ -1,0 +1,179 @@
+"""``irisnav train-detector``: render (once) a synthetic training set, train, export ONNX, evaluate.
+
+Reproduce the shipped model (services/detect/models/irisnav_yolo.onnx and .json)::
+
+    irisnav train-detector --real ../shared/data/real-eyes --overlay .cache/real_overlay.png
+
+``--eval-only`` evaluates an existing model (``--model``, default the one under ``--out``) on the
+held-out synthetic set and, with ``--real DIR``, on real photos (counts and an overlay contact sheet).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.detect.config import SHIPPED_MODEL
+from services.detect.core import Detection, Detector
+from services.detect.training.data import Sample, SampleFn, sample_rng, synth_sample
+from services.detect.training.evaluate import Metrics, evaluate
+from services.detect.training.realcheck import check_real
+
+log = logging.getLogger("irisnav.detect.training")
+
+REPO = Path(__file__).resolve().parents[3]
+EVAL_SEED = 20_240_917  # the held-out set: fixed, and never a training seed (those are small integers)
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="irisnav train-detector", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=SHIPPED_MODEL.parent, help="folder for irisnav_yolo.onnx and .json")
+    p.add_argument("--name", default=SHIPPED_MODEL.stem, help="model file name without extension")
+    p.add_argument("--cache", type=Path, default=REPO / ".cache" / "detect", help="folder for the rendered set")
+    p.add_argument("--minutes", type=float, default=30.0, help="wall-clock training budget")
+    p.add_argument("--steps", type=int, default=100_000, help="step budget (whichever budget ends first)")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--imgsz", type=int, default=320, help="square input size, a multiple of 32")
+    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--train-images", type=int, default=24_000, help="size of the rendered training set")
+    p.add_argument("--eval-images", type=int, default=1000, help="size of the held-out set")
+    p.add_argument("--workers", type=int, default=2, help="processes rendering the training set")
+    p.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-only", action="store_true", help="only evaluate --model")
+    p.add_argument("--model", type=Path, default=None, help="model to evaluate (default OUT/NAME.onnx)")
+    p.add_argument("--real", type=Path, default=None, help="folder of real eye photos to check the model on")
+    p.add_argument("--overlay", type=Path, default=None, help="contact sheet PNG of the real-photo detections")
+    p.add_argument("--scene-frames", type=int, default=8, help="frames of each named synthetic scene to check")
+    p.add_argument("--smoke", action="store_true", help="a few steps of a tiny model on a tiny set (for tests)")
+    args = p.parse_args(argv)
+    if args.imgsz % 32 or args.imgsz < 64:
+        p.error(f"--imgsz {args.imgsz} must be a multiple of 32, >= 64")
+    if args.smoke:
+        args.imgsz, args.batch, args.steps, args.train_images, args.eval_images = 64, 4, 3, 8, 4
+        args.workers = 1
+    return args
+
+
+def held_out(n: int, fn: SampleFn, size_hint: int) -> list[Sample]:
+    """The fixed held-out frames (at the renderer's own size, as the runtime would see them)."""
+    return [fn(sample_rng(EVAL_SEED, i), size_hint) for i in range(n)]
+
+
+def run_eval(detector: Detector, frames: Sequence[Sample]) -> Metrics:
+    preds: list[list[Detection]] = [detector.detect(img) for img, _ in frames]
+    return evaluate(preds, [g for _, g in frames], [(img.shape[1], img.shape[0]) for img, _ in frames],
+                    detector.names)
+
+
+def time_inference(detector: Detector, runs: int = 100) -> dict[str, float]:
+    """Median and p95 ms per 1920x1080 frame, letterbox + inference + decode/NMS (the detector's threads)."""
+    frame = np.random.default_rng(0).integers(0, 255, (1080, 1920, 3), dtype=np.uint8)
+    for _ in range(5):
+        detector.detect(frame)
+    ts = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        detector.detect(frame)
+        ts.append((time.perf_counter() - t) * 1e3)
+    return {"median_ms": float(np.median(ts)), "p95_ms": float(np.percentile(ts, 95))}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cv2.setNumThreads(1)
+    model_path = args.model or args.out / f"{args.name}.onnx"
+    out = model_path.with_suffix(".json")
+    command = "irisnav train-detector " + shlex.join(argv)
+    if args.eval_only:  # refresh the evaluation part of an existing report (or start one)
+        report: dict[str, object] = json.loads(out.read_text()) if out.exists() else {}
+        report["eval_command"] = command
+    else:
+        report = {"command": command, **train_and_export(args, model_path)}
+    detector = Detector(model_path, intra_op_threads=1)
+    frames = held_out(args.eval_images, synth_sample, args.imgsz)
+    metrics = run_eval(detector, frames)
+    print(f"held-out synthetic: {metrics.summary()}")
+    timing = time_inference(detector, runs=10 if args.smoke else 100)
+    print(f"inference (1080p frame incl. letterbox, 1 thread): median {timing['median_ms']:.2f} ms, "
+          f"p95 {timing['p95_ms']:.2f} ms")
+    scenes = scene_check(detector, 2 if args.smoke else args.scene_frames)
+    for name, row in scenes.items():
+        print(f"scene {name}: iris found {row['iris_found']}/{row['frames']}, crop holds iris "
+              f"{row['crop_holds_iris']}/{row['frames']}, centre error median {row['center_error_px_median']:.2f} px")
+    report.update(model=os.path.relpath(model_path.resolve(), REPO), size_bytes=model_path.stat().st_size,
+                  eval_seed=EVAL_SEED, heldout=asdict(metrics), scenes=scenes, inference=timing)
+    if args.real is not None:
+        real = check_real(detector, args.real, args.overlay)
+        print(f"real photos: {real['plausible']}/{real['images']} with a plausible iris box")
+        report["real"] = real
+    out.write_text(json.dumps(report, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+def scene_check(detector: Detector, per_scene: int) -> dict[str, dict[str, float]]:
+    """The named irisnav.synth scenes (what tracking runs on), ``per_scene`` frames each, full size."""
+    from irisnav.synth.scenes import SCENES, get_scene
+
+    rows: dict[str, dict[str, float]] = {}
+    for name in SCENES:
+        scene = get_scene(name)
+        frames = []
+        for i in np.linspace(0, scene.frames - 1, per_scene).round().astype(int):
+            img, truth = scene.render(int(i))
+            boxes = [(c, b[0] + 0.5, b[1] + 0.5, b[2] + 0.5, b[3] + 0.5)
+                     for c, b in ((0, truth.iris_box), (1, truth.sclera_box)) if b is not None]
+            frames.append((img, boxes))
+        m = run_eval(detector, frames)
+        rows[name] = {"frames": per_scene, "iris_found": round(m.iris_found * per_scene),
+                      "crop_holds_iris": round(m.crop_holds_iris * per_scene),
+                      "center_error_px_median": m.center_error_px["median"],
+                      "center_error_rel_median": m.center_error_rel["median"]}
+    return rows
+
+
+def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, object]:
+    """Render or reuse the set, train, export; returns the training half of the report."""
+    import torch
+
+    from services.detect.training.data import Augment, batches, render_set
+    from services.detect.training.export import export_onnx, max_export_error
+    from services.detect.training.model import TINY, ModelSpec, count_parameters
+    from services.detect.training.train import TrainConfig, train
+
+    spec = TINY if args.smoke else ModelSpec()
+    cfg = TrainConfig(imgsz=args.imgsz, batch=args.batch, steps=args.steps, minutes=args.minutes, lr=args.lr,
+                      threads=args.threads, seed=args.seed, spec=spec, log_every=1 if args.smoke else 20)
+    cache = args.cache / f"train_{args.imgsz}_s{args.seed}_n{args.train_images}"
+    t0 = time.monotonic()
+    data = render_set(cache, args.train_images, args.imgsz, args.seed, synth_sample, workers=args.workers)
+    render_s = time.monotonic() - t0
+    result = train(cfg, batches(data, args.batch, np.random.default_rng(args.seed), Augment()))
+    export_onnx(result.model, model_path, args.imgsz,
+                {"params": str(count_parameters(result.model)), "train_steps": str(result.steps)})
+    torch.save({"spec": asdict(spec), "state_dict": result.model.state_dict()}, cache / "last_ema.pt")
+    err = max_export_error(result.model, model_path, args.imgsz)
+    log.info("onnx vs torch max abs difference %.2e", err)
+    return {
+        "python": platform.python_version(),
+        "train": {"steps": result.steps, "images": result.images, "seconds": result.seconds,
+                  "render_seconds": render_s, "train_images": len(data), "params": count_parameters(result.model),
+                  "config": asdict(cfg), "export_max_abs_error": err},
+        "history": result.history[:: max(1, len(result.history) // 60)],
+    }

@@ -1,0 +1,54 @@
+"""The closed loop as real processes: capture (synthetic-arm) -> detect -> fit -> pose -> arm (sim), enabled as an
+operator would; the arm must follow the eye through a short step scenario and settle facing it."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from irisnav.bench.arm import closed_loop_processes, measure_steps, run_closed_loop, run_stats
+from irisnav.synth.scenes import EyeSteps, get_arm_scenario
+from schemas import ArmState
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = "arm640short"
+
+
+def _camera_position(s: ArmState) -> np.ndarray:
+    assert s.camera is not None
+    return np.array([s.camera.position.x, s.camera.position.y, s.camera.position.z])
+
+
+def test_the_arm_follows_the_eye_through_two_steps_and_settles_facing_it(tmp_path: Path) -> None:
+    sc = get_arm_scenario(SCENARIO)
+    assert isinstance(sc.motion, EyeSteps)
+    rec = run_closed_loop(SCENARIO, closed_loop_processes(SCENARIO), tmp_path)
+    stats = run_stats(rec, sc.scene.frames)
+    assert stats["truth_frames"] >= 0.95 * sc.scene.frames, stats
+    assert stats["tracked"] >= 0.9 * stats["eye_poses"], stats
+
+    results = measure_steps(sc.motion, rec.truth, sc.scene.fps)
+    assert [r.eye_deg for r in results] == [10.0, -10.0]
+    for r in results:  # settled facing the eye at the stand-off, within the issue's first targets (+ margin)
+        assert r.error_deg <= 1.5, r
+        assert abs(r.distance_mm - sc.standoff_mm) <= 2.0, r
+        assert r.settle_s is not None and r.settle_s <= 3.0, r
+
+    # it really moved: from +10 to -10 deg the camera swings ~77 mm along its arc around the eye
+    states = [s for s in rec.arm if s.camera is not None]
+    assert all(s.enabled for s in states[-20:]) and states[-1].mode in ("tracking", "holding")
+    start_of_last = sc.motion.steps()[-1].start_s
+    before = [s for s in states if s.header.stamp_ns <= rec.truth[round(start_of_last * sc.scene.fps)].header.stamp_ns]
+    assert np.linalg.norm(_camera_position(states[-1]) - _camera_position(before[-1])) > 60.0
+
+
+def test_the_graph_file_is_the_bench_graph() -> None:
+    graph = tomllib.loads((ROOT / "deploy" / "closedloop.toml").read_text())
+    procs = {p["name"]: p["args"] for p in graph["process"]}
+    bench = {p.name: p.args for p in closed_loop_processes("arm640sweep", loop=True, observer=None,
+                                                           health_period_s=None)}
+    assert set(procs) == set(bench) | {"recorder"}
+    for name, args in bench.items():
+        assert args == procs[name], name

@@ -1,0 +1,74 @@
+"""The shipped model (services/detect/models/irisnav_yolo.onnx) against rendered ground truth and the
+real photos: what the rest of the pipeline relies on. Thresholds sit below what the model measured
+(see irisnav_yolo.json beside it) with room for the small samples used here."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from schemas import Header, RawImage, Regions
+from services.detect.config import SHIPPED_MODEL, DetectConfig
+from services.detect.core import Detector
+from services.detect.node import DetectNode, open_detector
+from services.detect.training.cli import EVAL_SEED, held_out, run_eval
+from services.detect.training.data import synth_sample
+from services.detect.training.realcheck import check_real
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-eyes"
+
+
+@pytest.fixture(scope="module")
+def detector() -> Detector:
+    return open_detector(DetectConfig())
+
+
+def test_shipped_model_file_metadata_and_report(detector: Detector) -> None:
+    assert SHIPPED_MODEL.stat().st_size <= 8 * 2**20
+    assert (detector.layout, detector.imgsz, detector.names) == ("yolov8", (320, 320), {0: "iris", 1: "sclera"})
+    assert detector.metadata["task"] == "detect" and detector.metadata["stride"] == "32"
+    out = detector.session.get_outputs()[0].shape
+    assert out == [1, 6, 40 * 40 + 20 * 20 + 10 * 10]
+    report = json.loads(SHIPPED_MODEL.with_suffix(".json").read_text())
+    assert report["command"].startswith("irisnav train-detector")
+    assert report["eval_seed"] == EVAL_SEED and report["heldout"]["images"] >= 1000
+
+
+def test_shipped_model_on_held_out_synthetic_frames(detector: Detector) -> None:
+    m = run_eval(detector, held_out(40, synth_sample, 320))
+    assert m.iris_found >= 0.9
+    assert m.center_error_rel["median"] <= 0.05  # of the iris' width
+    assert m.crop_holds_iris >= 0.9
+    assert m.map50 >= 0.9
+
+
+def test_shipped_model_through_the_node_on_a_1080p_scene(detector: Detector) -> None:
+    from irisnav.synth.scenes import get_scene
+
+    img, truth = get_scene("shadow1080").render(150)
+    assert truth.iris_box is not None
+    node = DetectNode(DetectConfig(), detector)
+    msg = RawImage(header=Header(seq=1, stamp_ns=0), width=img.shape[1], height=img.shape[0], encoding="bgr8",
+                   step=img.shape[1] * 3, data=memoryview(img.tobytes()))
+    (topic, regions), = node.handle("image", msg, 0)
+    assert topic == "regions" and isinstance(regions, Regions)
+    iris = next(b for b in regions.boxes if b.label == "iris")
+    tx0, ty0, tx1, ty1 = truth.iris_box
+    w = tx1 - tx0
+    assert abs((iris.x0 + iris.x1) / 2 - (tx0 + tx1) / 2) < 0.05 * w
+    assert abs((iris.y0 + iris.y1) / 2 - (ty0 + ty1) / 2) < 0.05 * w
+    c = regions.crop
+    assert c is not None and c.x0 <= tx0 and c.y0 <= ty0 and c.x0 + c.width >= tx1 and c.y0 + c.height >= ty1
+
+
+def test_shipped_model_on_the_real_photos(detector: Detector, tmp_path: Path) -> None:
+    real = check_real(detector, REAL, tmp_path / "sheet.png")
+    assert real["images"] == 36
+    assert real["plausible"] >= 30
+    sheet = cv2.imread(str(tmp_path / "sheet.png"))
+    assert sheet is not None and sheet.shape[1] == 6 * 244
+    assert np.count_nonzero(sheet) > 0
