@@ -16,7 +16,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eval": ("irisnav.evaluate", "main", "the paper's accuracy tables on rendered protocols"),
     "bench": ("irisnav.bench", "main", "benchmarks: transport, pipeline, arm"),
     "train-detector": ("services.detect.training.cli", "main", "train, evaluate and export the YOLO detector"),
-    "status": ("irisnav.status", "main", "which services are alive, and their rates"),
+    "status": ("irisnav.status", "main", "which services are alive, their rates; stop the arm from anywhere"),
+    "deploy": ("irisnav.deploy", "main", "show a multi-machine graph's services and their command lines"),
     "replay": ("services.recorder.replay", "main", "publish a recorded MCAP log again"),
     "log": ("services.recorder.loginfo", "main", "inspect a recorded MCAP log (log info LOG.mcap)"),
 }

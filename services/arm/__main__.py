@@ -37,18 +37,19 @@ def make_backend(cfg: ArmConfig) -> ArmBackend:
 
 def control_loop(svc: Service, node: ArmNode, backend: ArmBackend, rate_hz: float) -> None:
     period = 1.0 / rate_hz
-    next_t = time.monotonic()
+    next_t = time.monotonic() + period
     while not svc.stop.is_set():
-        next_t += period
         urgent = False
-        while (wait := next_t - time.monotonic()) > 0 and not urgent:
-            item = svc.inbox.get(timeout=wait)
+        while (wait := next_t - time.monotonic()) > 0 and not urgent and not svc.stop.is_set():
+            item = svc.inbox.get(timeout=min(wait, period))
             if item is None:
-                break
+                continue
             dispatch(svc, "arm", node, item)
             urgent = item.topic == "arm/enable"  # an e-stop or disable acts at once, not next tick
-        if next_t < time.monotonic() - 5 * period:
-            next_t = time.monotonic()  # fell behind (e.g. the machine was busy): do not burst
+        if not urgent:  # the regular tick; an urgent one runs in between and leaves the schedule alone
+            next_t += period
+            if next_t <= time.monotonic():  # fell behind (a busy machine): skip, do not burst
+                next_t = time.monotonic() + period
         tick = node.tick(time.time_ns(), backend.state())
         result = apply_commands(backend, tick.commands)
         if result.refused:

@@ -96,9 +96,14 @@ class Service:
         self._subs.append(subscribe(self.session, self.keys, self.inbox, topic, policy, maxlen))
 
     def all_counters(self, *extra: collections.Counter[str]) -> dict[str, int]:
+        """The shell's, inbox's and publisher's counters, plus the node's own (a node counting the
+        same ``received.*`` / ``published.*`` keys does not double them)."""
         total: collections.Counter[str] = collections.Counter()
-        for c in (self.counters, self.inbox.counters, self.publisher.counters, *extra):
+        for c in (self.counters, self.inbox.counters, self.publisher.counters):
             total.update(c)
+        for c in extra:
+            for k, v in c.items():
+                total.setdefault(k, v)
         return dict(total)
 
     def maybe_report_health(self, *extra: collections.Counter[str], force: bool = False) -> None:
