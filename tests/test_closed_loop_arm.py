@@ -121,12 +121,12 @@ def test_the_tracked_eyeball_centre_is_forgotten_at_enable_and_after_a_gap() -> 
     rig.eye_override = lambda m: _as_pose_stage(m, np.array(m.normal))
     rig.enable()
     rig.run(0.5)
-    assert rig.node._tracked_eyeball(rig.now_ns) is not None
+    assert rig.node.eyeball_at(rig.now_ns) is not None
     rig.sending = False
     rig.run(0.6)
-    assert rig.node._tracked_eyeball(rig.now_ns) is None
+    assert rig.node.eyeball_at(rig.now_ns) is None
     rig.sending = True
     rig.run(0.2)
-    assert rig.node._tracked_eyeball(rig.now_ns) is not None
+    assert rig.node.eyeball_at(rig.now_ns) is not None
     rig.enable()
-    assert rig.node._tracked_eyeball(rig.now_ns) is None
+    assert rig.node.eyeball_at(rig.now_ns) is None

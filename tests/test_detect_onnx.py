@@ -76,7 +76,7 @@ def test_yolov8_model_with_symbolic_output_dims_and_no_metadata(tmp_path: Path) 
 def test_yolov5_model(tmp_path: Path) -> None:
     out = np.zeros((1, 40, 7), np.float32)
     out[0, 0] = [160, 150, 20, 20, 0.9, 0.95, 0.05]  # iris, objectness 0.9
-    out[0, 1] = [160, 150, 20, 20, 0.2, 0.05, 0.95]  # objectness too low
+    out[0, 1] = [160, 150, 20, 20, 0.1, 0.05, 0.95]  # objectness below the 0.15 threshold
     d = Detector(const_model(tmp_path / "m.onnx", out, {"names": "{0: 'iris', 1: 'sclera'}"}))
     dets = d.detect(FRAME)
     assert d.layout == "yolov5" and [x.class_id for x in dets] == [0]

@@ -27,8 +27,13 @@ def clip(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, list[dic
 
 
 def _track(video: Path, camera: Path, out: Path, mode: str) -> list[dict]:
+    # the clip squeezes the protocol's 60 deg turn into 24 frames (75 deg/s): judge the raw poses,
+    # not the temporal filter's lag; the settings file also checks that [pose] reaches both modes
+    cfg = out.with_suffix(".toml")
+    cfg.write_text("[pose]\nfilter_enabled = false\n")
     r = subprocess.run([PY, "-m", "irisnav", "track", str(video), "--camera", str(camera), "--iris-radius-mm", "5.9",
-                        "--out", str(out), "--mode", mode], capture_output=True, text=True, timeout=300)
+                        "--out", str(out), "--mode", mode, "--config", str(cfg)], capture_output=True, text=True,
+                       timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "done in" in r.stderr, "a progress report is shown"
     return [json.loads(line) for line in out.read_text().splitlines()]
@@ -45,15 +50,19 @@ def test_inproc_and_pipeline_modes_agree_and_are_accurate(clip, tmp_path: Path) 
                           "latency_ms"}
         assert {k: v for k, v in a.items() if k != "latency_ms"} == {k: v for k, v in b.items() if k != "latency_ms"}
         assert b["latency_ms"] > 0
+    gaze_errors = []
     for r, t in zip(inproc, truth, strict=True):
         assert r["tracked"], f"frame {r['frame']} lost"
         e = r["iris"]
         assert e["a"] >= e["b"] > 0 and 0 <= e["angle_deg"] < 180
         assert math.hypot(e["cx"] - t["iris"]["cx"], e["cy"] - t["iris"]["cy"]) < 1.0
         gaze_err = math.degrees(math.acos(min(1.0, float(np.dot(r["normal"], t["normal"])))))
+        # near frontal the normal is ill-conditioned (cos theta = b/a): a few degrees at 360p
         assert gaze_err < 3.0, f"frame {r['frame']}: gaze error {gaze_err:.2f} deg"
+        gaze_errors.append(gaze_err)
         assert np.linalg.norm(np.subtract(r["center_mm"], t["center_mm"])) < 2.0
         assert 0.0 <= r["confidence"] <= 1.0
+    assert float(np.mean(gaze_errors)) < 1.0, gaze_errors
 
 
 def test_track_bad_input_names_the_file(tmp_path: Path, clip) -> None:  # type: ignore[no-untyped-def]

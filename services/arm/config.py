@@ -36,14 +36,20 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_gaze_angle_deg: float = 60.0
     min_eye_distance_mm: float = 120.0
     max_eye_distance_mm: float = 450.0
-    # the pose's two-fold ambiguity: take the pose's normal or its mirror image (the circle pose's other solution),
-    # whichever puts the eyeball centre nearer where it has been in the base frame (an eye turns about a centre
-    # that stays put), if nearer by eyeball_margin_mm; the centre is tracked with time constant eyeball_tau_s and
-    # forgotten after eyeball_reset_s without a pose or at a new enable
+    # the eye turns about an eyeball centre that stays put in the base frame while the camera moves: track it
+    # (inverse-variance weighted, memory eyeball_tau_s, forgotten after eyeball_reset_s without a pose and at a new
+    # enable) and use it (1) against the pose's two-fold ambiguity: take the mirror solution when that puts the
+    # eyeball centre nearer the tracked one by eyeball_margin_mm; (2) for the gaze: the direction from the tracked
+    # centre to the iris centre, fused with the pose's normal by their expected errors (the normal's is
+    # normal_sigma_deg for a frontal view, where the ellipse hardly tells the tilt, less when oblique; the iris
+    # centre's is iris_center_sigma_mm across the line of sight). Give it unfiltered poses: a filter in the moving
+    # camera's frame lags, and the arm smooths in the base frame (smoothing_tau_s) anyway.
     eyeball_tracking: bool = True
-    eyeball_tau_s: float = 1.0
+    eyeball_tau_s: float = 2.0
     eyeball_margin_mm: float = 0.2
     eyeball_reset_s: float = 1.0
+    normal_sigma_deg: float = 1.0
+    iris_center_sigma_mm: float = 0.05
     # geometry limits
     workspace_min_mm: Vec3 = (-700.0, -700.0, -100.0)
     workspace_max_mm: Vec3 = (700.0, 700.0, 900.0)
@@ -74,7 +80,7 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                      "a_max_mm_s2", "alpha_max_deg_s2", "stale_ms", "min_eye_distance_mm", "max_jump_mm",
                      "max_jump_deg", "connect_timeout_s", "call_timeout_s", "reconnect_initial_s",
                      "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2",
-                     "eyeball_tau_s", "eyeball_reset_s"):
+                     "eyeball_tau_s", "eyeball_reset_s", "normal_sigma_deg", "iris_center_sigma_mm"):
             _positive(name, getattr(self, name))
         for name in ("smoothing_tau_s", "step_min_mm", "step_min_deg", "eyeball_margin_mm"):
             _non_negative(name, getattr(self, name))

@@ -164,6 +164,25 @@ def eyeball_in_base(T_base_cam: FloatArray, center_cam: FloatArray, normal_cam: 
     return T_base_cam[:3, :3] @ c + T_base_cam[:3, 3]
 
 
+#: how fast the ellipse normal's uncertainty falls with the view's obliquity (its sine), and where it has halved
+NORMAL_SIGMA_KNEE = math.sin(math.radians(4.0))
+
+
+def normal_sigma(normal_cam: FloatArray, center_cam: FloatArray, frontal_sigma: float) -> float:
+    """The expected error (rad) of a normal measured from the iris ellipse: largest (``frontal_sigma``) when the
+    iris faces the camera, where the ellipse's shape hardly changes with the tilt, falling as the view gets
+    oblique (about 0.8, 0.5 and 0.1 deg at 0, 3 and 10 deg for an 84 px iris)."""
+    los = np.asarray(center_cam, dtype=np.float64) / np.linalg.norm(center_cam)
+    sin_tilt = float(np.linalg.norm(np.cross(np.asarray(normal_cam, dtype=np.float64), los)))
+    return frontal_sigma * NORMAL_SIGMA_KNEE / (NORMAL_SIGMA_KNEE + sin_tilt)
+
+
+def fuse_directions(a: FloatArray, var_a: float, b: FloatArray, var_b: float) -> FloatArray:
+    """Two unit vectors' inverse-variance weighted mean (small angles), normalized."""
+    m = (np.asarray(a, dtype=np.float64) * var_b + np.asarray(b, dtype=np.float64) * var_a) / (var_a + var_b)
+    return m / np.linalg.norm(m)
+
+
 def camera_target(eye: EyeInBase, T_base_cam: FloatArray, standoff_mm: float) -> FloatArray:
     """The camera pose on the gaze axis at ``standoff_mm``, looking along the reversed normal.
 

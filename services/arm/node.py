@@ -13,9 +13,10 @@ Rules (see :mod:`services.arm.safety` for their names):
 - with no accepted pose for ``stale_ms`` the arm stops; ``ArmState.limit`` then names the last
   rejection reason, or ``stale_pose``;
 - the commanded pose moves towards the smoothed target within the speed/acceleration limits;
-- the pose's normal may be the circle pose's mirror solution (a wrong ambiguity pick): the node tracks the eyeball
-  centre in the base frame (it stays put while the eye turns and the camera moves) and takes the mirror normal
-  when that puts the eyeball centre clearly nearer the tracked one (``ambiguity_flipped``).
+- the eye turns about an eyeball centre that stays put in the base frame while the camera moves; the node tracks
+  it and uses it against wrong picks of the pose's two-fold ambiguity (it takes the mirror solution when that puts
+  the eyeball centre clearly nearer the tracked one: ``ambiguity_flipped``) and for the gaze near frontal views,
+  where the iris centre's direction from the eyeball centre is better than the ellipse's normal.
 """
 
 from __future__ import annotations
@@ -41,12 +42,14 @@ from services.arm.core import (
     at_rest,
     eye_in_base,
     eyeball_in_base,
+    fuse_directions,
     gaze_error,
     in_box,
     interpolate,
     is_finite_pose,
     limit_step,
     mirror_normal,
+    normal_sigma,
     pose_delta,
     pose_to_msg,
     tcp_target,
@@ -55,6 +58,15 @@ from services.arm.core import (
 log = logging.getLogger("irisnav.arm")
 
 Outgoing = list[tuple[str, Message]]
+
+
+@dataclass(frozen=True)
+class Eyeball:
+    """An eyeball centre in the base frame (mm), its information (1 / variance, mm^-2) and when it was seen."""
+
+    center: FloatArray
+    info: float
+    ns: int
 
 
 @dataclass
@@ -75,7 +87,7 @@ class ArmNode:
         self.estop = False
         self._eye: EyeInBase | None = None
         self._eye_ns: int | None = None
-        self._eyeball: tuple[int, FloatArray] | None = None  # (when, where): the tracked eyeball centre in base
+        self._eyeball: Eyeball | None = None  # the tracked eyeball centre
         self._target: FloatArray | None = None  # last accepted target TCP
         self._goal: FloatArray | None = None  # the smoothed target the arm heads for
         self._acquired = False  # a target was accepted since the last enable
@@ -134,7 +146,7 @@ class ArmNode:
         T_base_tcp = self._tcp_at(eye.header.stamp_ns)
         T_base_cam = T_base_tcp @ self.T_tcp_cam
         center = np.array(eye.center_mm)
-        normal, eyeball = self._resolve_ambiguity(eye, T_base_cam, center, np.array(eye.normal), now_ns)
+        normal, eyeball = self._gaze(eye, T_base_cam, center, np.array(eye.normal), now_ns)
         eye_b = eye_in_base(T_base_cam, center, normal)
         target = tcp_target(eye_b, T_base_tcp, self.T_tcp_cam, self.cfg.standoff_mm)
         reference = self._target if self.enabled and self._acquired else None
@@ -152,41 +164,54 @@ class ArmNode:
         header = Header(eye.header.seq, eye.header.stamp_ns, self.cfg.base_frame, eye.header.trace)
         return [("arm/target", ArmTarget(header=header, tcp=pose_to_msg(target), source_seq=eye.header.seq))]
 
-    def _resolve_ambiguity(self, eye: EyePose, T_base_cam: FloatArray, center: FloatArray, normal: FloatArray,
-                           now_ns: int) -> tuple[FloatArray, FloatArray | None]:
-        """The pose's normal or its mirror solution, whichever puts the eyeball centre (base frame) nearer the
-        tracked one by ``eyeball_margin_mm``; and that eyeball centre (None when not tracking)."""
+    def _gaze(self, eye: EyePose, T_base_cam: FloatArray, center: FloatArray, normal: FloatArray,
+                           now_ns: int) -> tuple[FloatArray, Eyeball | None]:
+        """The normal (camera frame) to act on, and this pose's eyeball-centre sample (None when not tracking):
+        the pose's normal or its mirror solution, whichever agrees with the tracked eyeball centre, fused with the
+        direction from that centre to the iris centre."""
         if not self.cfg.eyeball_tracking or eye.eyeball_center_mm is None:
             return normal, None
         depth = float(np.linalg.norm(center - np.array(eye.eyeball_center_mm)))
         if not 1.0 <= depth <= 30.0:  # not an eyeball behind an iris: nothing to go by
             return normal, None
+        ball = self.eyeball_at(now_ns)
         own = eyeball_in_base(T_base_cam, center, normal, depth)
-        ref = self._tracked_eyeball(now_ns)
-        if ref is None:
-            return normal, own
-        mirror = mirror_normal(center, normal)
-        other = eyeball_in_base(T_base_cam, center, mirror, depth)
-        if float(np.linalg.norm(other - ref)) + self.cfg.eyeball_margin_mm < float(np.linalg.norm(own - ref)):
-            self.counters["ambiguity_flipped"] += 1
-            return mirror, other
-        return normal, own
+        if ball is not None:
+            mirror = mirror_normal(center, normal)
+            other = eyeball_in_base(T_base_cam, center, mirror, depth)
+            if np.linalg.norm(other - ball.center) + self.cfg.eyeball_margin_mm < np.linalg.norm(own - ball.center):
+                self.counters["ambiguity_flipped"] += 1
+                normal, own = mirror, other
+        sigma_n = normal_sigma(normal, center, math.radians(self.cfg.normal_sigma_deg))
+        sigma_c = self.cfg.iris_center_sigma_mm
+        sample = Eyeball(own, 1.0 / ((depth * sigma_n) ** 2 + sigma_c**2), now_ns)
+        if ball is None:
+            return normal, sample
+        R, t = T_base_cam[:3, :3], T_base_cam[:3, 3]
+        from_ball = center - R.T @ (ball.center - t)
+        var_from_ball = (1.0 / ball.info + sigma_c**2) / depth**2
+        fused = fuse_directions(normal, sigma_n**2, from_ball / np.linalg.norm(from_ball), var_from_ball)
+        return fused, sample
 
-    def _tracked_eyeball(self, now_ns: int) -> FloatArray | None:
-        if self._eyeball is None or now_ns - self._eyeball[0] > self.cfg.eyeball_reset_s * 1e9:
+    def eyeball_at(self, now_ns: int) -> Eyeball | None:
+        """The tracked eyeball centre, unless forgotten by ``now_ns``."""
+        ball = self._eyeball
+        if ball is None or now_ns - ball.ns > self.cfg.eyeball_reset_s * 1e9:
             return None
-        return self._eyeball[1]
+        return ball
 
-    def _track_eyeball(self, eyeball: FloatArray | None, now_ns: int) -> None:
-        if eyeball is None:
+    def _track_eyeball(self, sample: Eyeball | None, now_ns: int) -> None:
+        """Fold an accepted pose's eyeball centre into the tracked one (older information fades with
+        ``eyeball_tau_s``)."""
+        if sample is None:
             return
-        ref = self._tracked_eyeball(now_ns)
-        if ref is None:
-            self._eyeball = (now_ns, eyeball)
+        ball = self.eyeball_at(now_ns)
+        if ball is None:
+            self._eyeball = sample
             return
-        assert self._eyeball is not None
-        alpha = 1.0 - math.exp(-max(0.0, now_ns - self._eyeball[0]) / (self.cfg.eyeball_tau_s * 1e9))
-        self._eyeball = (now_ns, ref + alpha * (eyeball - ref))
+        info = ball.info * math.exp(-max(0, now_ns - ball.ns) / (self.cfg.eyeball_tau_s * 1e9))
+        total = info + sample.info
+        self._eyeball = Eyeball((info * ball.center + sample.info * sample.center) / total, total, now_ns)
 
     def _reject(self, reason: str, text: str) -> Outgoing:
         self.counters[f"rejected.{reason}"] += 1

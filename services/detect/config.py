@@ -14,7 +14,7 @@ class DetectConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """``model`` empty means the shipped model (found next to this package, not in the working directory)."""
 
     model: str = ""
-    conf_threshold: float = 0.25
+    conf_threshold: float = 0.15
     iou_threshold: float = 0.5
     intra_op_threads: int = 1
     max_detections: int = 100

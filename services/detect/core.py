@@ -286,7 +286,7 @@ class Detector:
     :func:`detect_layout`. Raises :class:`ModelError` naming the file for anything unusable.
     """
 
-    def __init__(self, path: str | Path, *, conf: float = 0.25, iou: float = 0.45, intra_op_threads: int = 1,
+    def __init__(self, path: str | Path, *, conf: float = 0.15, iou: float = 0.5, intra_op_threads: int = 1,
                  max_det: int = 100, default_imgsz: int = 640) -> None:
         import onnxruntime as ort  # imported here: importing it writes telemetry files (design.md §6)
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.detect.config import SHIPPED_MODEL
+from services.detect.config import SHIPPED_MODEL, DetectConfig
 from services.detect.core import Detection, Detector
 from services.detect.training.data import Sample, SampleFn, sample_rng, synth_sample
 from services.detect.training.evaluate import Metrics, evaluate
@@ -105,7 +105,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         report["eval_command"] = command
     else:
         report = {"command": command, **train_and_export(args, model_path)}
-    detector = Detector(model_path, intra_op_threads=1)
+    runtime = DetectConfig()  # evaluate with the thresholds the detect stage uses
+    detector = Detector(model_path, conf=runtime.conf_threshold, iou=runtime.iou_threshold, intra_op_threads=1)
     frames = held_out(args.eval_images, synth_sample, args.imgsz)
     metrics = run_eval(detector, frames)
     print(f"held-out synthetic: {metrics.summary()}")
