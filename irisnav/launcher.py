@@ -217,6 +217,7 @@ class Supervisor:
 
     def shutdown(self, grace_s: float = 5.0) -> None:
         """SIGTERM every child we started (by PID), then SIGKILL what is left after ``grace_s``."""
+        self.stop.set()  # what follows is an orderly stop: lost liveliness is expected now
         procs = [c.proc for c in reversed(self.children) if c.proc is not None and c.proc.poll() is None]
         for p in procs:
             p.send_signal(signal.SIGTERM)
