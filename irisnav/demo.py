@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from irisnav.bench.arm import enable_arm
 from irisnav.bench.stats import pct
 from irisnav.launcher import Supervisor, load_graph
 from schemas import ArmState, DecodeError, EyePose, EyeTruth, Health, Message, decode_any
@@ -73,8 +74,8 @@ class Summary:
         if lat:
             p = pct(lat, 50, 95, 99)
             lines.append(f"latency capture->eye p50 {p['p50']:.1f} ms, p95 {p['p95']:.1f} ms, p99 {p['p99']:.1f} ms")
-        skipped = {name: sum(v for k, v in h.counters.items() if k.startswith("skipped."))
-                   for name, h in health.items()}
+        frame_topics = ("skipped.image", "skipped.regions", "skipped.iris", "skipped.eye")
+        skipped = {name: sum(v for k, v in h.counters.items() if k in frame_topics) for name, h in health.items()}
         lines.append("skipped frames       " + (", ".join(f"{k} {v}" for k, v in sorted(skipped.items())) or "-"))
         if arm:
             last = arm[-1]
@@ -125,6 +126,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     with zenoh.open(zenoh_config("peer", [graph.router], [])) as session:
         subs = [session.declare_subscriber(k, summary.on_sample) for k in (
             keys.topic("eye"), keys.topic("truth"), keys.topic("arm/state"), keys.health_all())]
+        enabler = None
+        if any(p.name == "arm" for p in graph.process):  # the operator's enable, once the arm reports
+            enabler = threading.Thread(target=enable_arm, daemon=True, args=(
+                session, keys, lambda: bool(summary.arm) and summary.arm[-1].enabled, 120.0, sup.stop),
+                kwargs={"operator": "demo"})
+            enabler.start()
         rc = sup.run(args.duration)
         for sub in subs:
             sub.undeclare()

@@ -11,7 +11,16 @@ import numpy as np
 import pytest
 
 from schemas.eye import EyePose
-from services.arm.core import Limits, at_rest, limit_step, mirror_normal, pose_delta, rpy_to_matrix, transform
+from services.arm.core import (
+    EyeInBase,
+    Limits,
+    at_rest,
+    limit_step,
+    mirror_normal,
+    pose_delta,
+    rpy_to_matrix,
+    transform,
+)
 from tests.test_arm_safety import Rig
 
 LIM = Limits(v_max=50.0, w_max=math.radians(20.0), a_max=100.0, alpha_max=math.radians(40.0))
@@ -116,17 +125,30 @@ def test_without_the_eyeball_centre_wrong_picks_lead_the_arm_away() -> None:
     assert rig.error()[1] > 5.0  # it turned towards the mirror solution, away from the eye
 
 
-def test_the_tracked_eyeball_centre_is_forgotten_at_enable_and_after_a_gap() -> None:
-    rig = Rig(eyeball_reset_s=0.5)
+def test_the_eyeball_centre_is_learnt_from_oblique_views_and_forgotten_at_enable_and_after_a_gap() -> None:
+    for forget in ("enable", "gap"):
+        rig = Rig(eyeball_reset_s=0.5)
+        rig.eye_override = lambda m: _as_pose_stage(m, np.array(m.normal))
+        rig.enable()
+        rig.run(0.5)  # the eye is seen 10 deg off the camera's axis at first: oblique
+        ball = rig.node.eyeball_at(rig.now_ns)
+        assert ball is not None
+        true_center = rig.eye.center - LIMBUS_DEPTH_MM * rig.eye.normal
+        # to within the rig's one-tick lag between the pose the eye is seen from and the one the node looks up
+        assert np.linalg.norm(ball.center - true_center) < 0.3
+        if forget == "enable":
+            rig.enable()
+        else:
+            rig.sending = False
+            rig.run(0.6)
+        assert rig.node.eyeball_at(rig.now_ns) is None
+
+
+def test_near_frontal_views_do_not_teach_the_eyeball_centre() -> None:
+    rig = Rig()
+    cam = rig.camera()
+    rig.eye = EyeInBase(rig.eye.center, -cam[:3, 2])  # facing the camera (3 deg off its line of sight at most)
     rig.eye_override = lambda m: _as_pose_stage(m, np.array(m.normal))
     rig.enable()
-    rig.run(0.5)
-    assert rig.node.eyeball_at(rig.now_ns) is not None
-    rig.sending = False
-    rig.run(0.6)
-    assert rig.node.eyeball_at(rig.now_ns) is None
-    rig.sending = True
-    rig.run(0.2)
-    assert rig.node.eyeball_at(rig.now_ns) is not None
-    rig.enable()
-    assert rig.node.eyeball_at(rig.now_ns) is None
+    rig.run(1.0)
+    assert rig.node.eyeball_at(rig.now_ns) is None and rig.error()[1] < 0.1

@@ -31,9 +31,9 @@ def test_the_arm_follows_the_eye_through_two_steps_and_settles_facing_it(tmp_pat
 
     results = measure_steps(sc.motion, rec.truth, sc.scene.fps)
     assert [r.eye_deg for r in results] == [10.0, -10.0]
-    for r in results:  # settled facing the eye at the stand-off, within the issue's first targets (+ margin)
-        assert r.error_deg <= 1.5, r
-        assert abs(r.distance_mm - sc.standoff_mm) <= 2.0, r
+    for r in results:  # settled facing the eye at the stand-off, within the issue's first targets
+        assert r.error_deg <= 1.0, r
+        assert abs(r.distance_mm - sc.standoff_mm) <= 1.0, r
         assert r.settle_s is not None and r.settle_s <= 3.0, r
 
     # it really moved: from +10 to -10 deg the camera swings ~77 mm along its arc around the eye
@@ -45,8 +45,13 @@ def test_the_arm_follows_the_eye_through_two_steps_and_settles_facing_it(tmp_pat
 
 
 def test_the_graph_file_is_the_bench_graph() -> None:
-    graph = tomllib.loads((ROOT / "deploy" / "closedloop.toml").read_text())
+    """deploy/local.toml (make demo) is the bench's loop; only its camera sends JPEG (a small demo.mcap)."""
+    graph = tomllib.loads((ROOT / "deploy" / "local.toml").read_text())
     procs = {p["name"]: p["args"] for p in graph["process"]}
+    cap = procs["capture"]
+    i = cap.index("--transport")
+    assert cap[i + 1] == "jpeg"
+    procs["capture"] = cap[:i] + cap[i + 2:]
     bench = {p.name: p.args for p in closed_loop_processes("arm640sweep", loop=True, observer=None,
                                                            health_period_s=None)}
     assert set(procs) == set(bench) | {"recorder"}

@@ -45,20 +45,23 @@ def facing_pose(source: ArmFollowingSource, i: int, standoff_mm: float, roll_deg
     return source.T_base_rig @ T_rig_cam
 
 
-def test_first_arm_state_puts_the_eye_in_front_of_the_camera_off_its_axis() -> None:
+def test_first_arm_state_puts_the_eye_in_front_of_the_camera_seen_obliquely() -> None:
     src = ArmFollowingSource("arm640short")
     assert isinstance(src, ArmFollower) and not src.following
     src.follow(state(HOME_CAM))
     assert src.following and src.T_base_rig is not None
-    # the eye turns about the base x axis; the rig's z axis is the camera's optical axis turned 2 deg about x
+    # the eye turns about the base x axis
     assert np.allclose(src.T_base_rig[:3, 0], [1.0, 0.0, 0.0], atol=1e-12)
     img, truth = src.read(), src.last_truth
     assert img is not None and img.shape == (480, 640, 3) and truth is not None
-    # the start pose: camera at (5, -4, -15) in the rig, the iris at (0, 0, 210), the optical axis 2 deg off the gaze
-    assert np.linalg.norm(truth.center_mm) == pytest.approx(math.sqrt(5**2 + 4**2 + 225**2), abs=1e-6)
-    error = math.degrees(math.acos(-truth.normal[2]))
-    assert error == pytest.approx(2.0, abs=1e-6)
-    assert truth.iris_visible_fraction > 0.99  # wholly in view
+    # the start: 8 deg around the eye from the reference camera, then (5, -4, -15) mm off in its own frame
+    start = src.scenario.T_world_camera_start()
+    iris = np.array([0.0, 0.0, 210.0])  # the rig's iris centre at 0 deg
+    assert np.linalg.norm(truth.center_mm) == pytest.approx(np.linalg.norm(iris - start[:3, 3]), abs=1e-6)
+    assert 220.0 < np.linalg.norm(truth.center_mm) < 230.0
+    assert math.degrees(math.acos(-truth.normal[2])) == pytest.approx(8.0, abs=1e-6)  # seen 8 deg obliquely
+    assert truth.iris_visible_fraction > 0.99 and truth.sclera_box is not None  # wholly in view
+    assert all(0 < v < lim for v, lim in zip(truth.sclera_box, (640, 480, 640, 480), strict=True))
     assert 70.0 < 2 * truth.iris.a < 90.0  # ~80 px across at 225 mm with the 1500 px lens
     assert src.last_stamp_ns == 123_456_789  # stamped with the time of the pose it was rendered from
 
@@ -90,7 +93,9 @@ def test_the_view_follows_every_new_arm_pose() -> None:
     src.read()
     second = src.last_truth
     assert first is not None and second is not None and src.last_stamp_ns == 999
-    assert second.center_mm[2] == pytest.approx(first.center_mm[2] - 20.0, abs=1e-6)  # along its optical axis
+    los = np.array(first.center_mm) / np.linalg.norm(first.center_mm)  # the camera moved 20 mm along its axis
+    assert np.allclose(np.array(second.center_mm), np.array(first.center_mm) - [0.0, 0.0, 20.0], atol=1e-6)
+    assert los[2] > 0.99
 
 
 def test_rig_pose_gives_the_start_pose_and_keeps_the_turning_axis_for_any_camera() -> None:
@@ -100,7 +105,7 @@ def test_rig_pose_gives_the_start_pose_and_keeps_the_turning_axis_for_any_camera
         T_cam0 = np.eye(4)
         T_cam0[:3, :3], T_cam0[:3, 3] = R, rng.uniform(-500, 500, 3)
         start = np.eye(4)
-        start[:3, :3], start[:3, 3] = rot_x(rng.uniform(-5, 5)), rng.uniform(-20, 20, 3)
+        start[:3, :3], start[:3, 3] = rot_x(rng.uniform(-10, 10)), rng.uniform(-20, 20, 3)
         T = rig_pose(T_cam0, start)
         cam_in_rig = invert(T) @ T_cam0
         assert np.allclose(cam_in_rig[:3, 3], start[:3, 3], atol=1e-9)

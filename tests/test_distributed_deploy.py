@@ -105,5 +105,7 @@ def test_status_expects_the_services_of_either_kind_of_graph() -> None:
         return expected_services(argparse.Namespace(expect=["operator-console"], graph=str(graph)))
 
     assert expect(GRAPH) == ["operator-console", "capture", "router", "detect", "fit", "pose", "recorder", "arm"]
-    assert expect(ROOT / "deploy" / "local.toml") == ["operator-console", "router", "detect", "fit", "pose",
+    assert expect(ROOT / "deploy" / "local.toml") == ["operator-console", "router", "detect", "fit", "pose", "arm",
                                                       "recorder", "capture"]
+    assert expect(ROOT / "deploy" / "openloop.toml") == ["operator-console", "router", "detect", "fit", "pose",
+                                                         "recorder", "capture"]

@@ -16,7 +16,6 @@ a 2.078 deg mean error.
 from __future__ import annotations
 
 import argparse
-import logging
 import math
 import tempfile
 import threading
@@ -39,17 +38,21 @@ from services.common.bus import zenoh_config
 from services.common.run import setup_logging
 from services.common.topics import Keys
 
-log = logging.getLogger("irisnav.bench")
-
 PAPER = {"mean_distance_mm": 209.362, "mean_error_deg": 2.078}
 STAGES = ("detect", "fit", "pose", "arm")
 OBSERVER = "armbench"
+#: closed-loop settings (measured with arm640steps): the arm reports its pose at 50 Hz (the frames' exposure
+#: stamps and the rendered view are at most 20 ms old) and smooths its target over 0.25 s; pose does not filter
+#: in the moving camera's frame (that lags by tens of ms at 50 mm/s) and the arm smooths in the base frame
+ARM_SETTINGS = ("state_rate_hz=50", "smoothing_tau_s=0.25")
+POSE_SETTINGS = ("filter_enabled=false",)
 
 
 def closed_loop_processes(scenario: str, *, loop: bool = False, model: str | None = None,
                           arm_settings: Sequence[str] = (), pose_settings: Sequence[str] = (),
                           observer: str | None = OBSERVER, health_period_s: float | None = 0.5) -> list[ProcessSpec]:
-    """The closed-loop graph's processes (deploy/closedloop.toml is the same graph as a file). Capture starts
+    """The closed-loop graph's processes (deploy/local.toml is the same graph as a file, its camera sending JPEG), with
+    ``ARM_SETTINGS`` / ``POSE_SETTINGS`` and then ``arm_settings`` / ``pose_settings`` (KEY=VALUE). Capture starts
     when the stages and ``observer`` (the liveliness name of whoever records the run) are alive."""
     health = [] if health_period_s is None else ["--health-period", str(health_period_s)]
 
@@ -59,8 +62,9 @@ def closed_loop_processes(scenario: str, *, loop: bool = False, model: str | Non
     procs = [
         ProcessSpec(name="detect", args=["-m", "services.detect", *health, *(["--model", model] if model else [])]),
         ProcessSpec(name="fit", args=["-m", "services.fit", *health]),
-        ProcessSpec(name="pose", args=["-m", "services.pose", *health, *sets(pose_settings)]),
-        ProcessSpec(name="arm", args=["-m", "services.arm", "--backend", "sim", *health, *sets(arm_settings)]),
+        ProcessSpec(name="pose", args=["-m", "services.pose", *health, *sets((*POSE_SETTINGS, *pose_settings))]),
+        ProcessSpec(name="arm", args=["-m", "services.arm", "--backend", "sim", *health,
+                                      *sets((*ARM_SETTINGS, *arm_settings))]),
     ]
     procs.append(ProcessSpec(name="capture", restart="never", args=[
         "-m", "services.capture", "--source", f"synthetic-arm:{scenario}", *health, *(["--loop"] if loop else []),
@@ -267,8 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--band-mm", type=float, default=1.0, help="settling band on the distance")
     p.add_argument("--band-deg", type=float, default=1.0, help="settling band on the error angle")
     p.add_argument("--model", default=None, help="a YOLO .onnx instead of the shipped one")
-    p.add_argument("--arm-set", action="append", default=[], metavar="KEY=VALUE", help="an arm setting (repeatable)")
-    p.add_argument("--pose-set", action="append", default=[], metavar="KEY=VALUE", help="a pose setting (repeatable)")
+    p.add_argument("--arm-set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"an arm setting, after {' '.join(ARM_SETTINGS)} (repeatable)")
+    p.add_argument("--pose-set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"a pose setting, after {' '.join(POSE_SETTINGS)} (repeatable)")
     p.add_argument("--log-dir", default=None, help="keep the processes' logs here")
     p.add_argument("--json", default=None, metavar="OUT")
     return p

@@ -44,7 +44,6 @@ from irisnav.synth.model import (
     EyeState,
     rot_x,
     rot_y,
-    rot_z,
     rotation_between,
 )
 from irisnav.synth.render import render
@@ -382,23 +381,25 @@ class ArmScenario:
     """A closed-loop scene: the eye rig (``scene``'s world frame), where the arm's camera starts in it, and the
     eye's motion. Frame ``i`` is at scenario time ``i / scene.fps`` seconds.
 
-    ``camera_start_mm`` / ``camera_start_deg`` place the arm's initial camera in the rig frame (position, and
-    fixed-axis x, y, z rotations of its optical axis): a little off the reference camera, so the arm has to move;
-    only the optical axis counts (the arm's camera keeps its own roll).
+    The arm's camera starts ``camera_start_view_deg`` around the eye (about the rig's x axis, through the eyeball
+    centre) from the reference camera, and ``camera_start_offset_mm`` off that in its own frame: an oblique view
+    with the eye near the image centre, so the arm has to move (and turn) to face it. Only the optical axis
+    counts (the arm's camera keeps its own roll).
     """
 
     scene: Scene
     motion: EyeSteps | EyeSweep | None
-    camera_start_mm: tuple[float, float, float] = (5.0, -4.0, -15.0)
-    camera_start_deg: tuple[float, float, float] = (2.0, 0.0, 0.0)
+    camera_start_view_deg: float = 8.0
+    camera_start_offset_mm: tuple[float, float, float] = (5.0, -4.0, -15.0)
     standoff_mm: float = ARM_STANDOFF_MM
 
     def T_world_camera_start(self) -> F64:
         """The arm's initial camera pose in the rig frame (camera -> rig)."""
-        rx, ry, rz = self.camera_start_deg
+        E = np.asarray(self.scene.eyeball_center_mm, dtype=np.float64)
+        R = rot_x(self.camera_start_view_deg)
         T = np.eye(4)
-        T[:3, :3] = rot_z(rz) @ rot_y(ry) @ rot_x(rx)
-        T[:3, 3] = self.camera_start_mm
+        T[:3, :3] = R
+        T[:3, 3] = E + R @ (np.asarray(self.camera_start_offset_mm, dtype=np.float64) - E)
         return T
 
     def eye_deg(self, i: int) -> float:

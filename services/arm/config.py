@@ -36,16 +36,18 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_gaze_angle_deg: float = 60.0
     min_eye_distance_mm: float = 120.0
     max_eye_distance_mm: float = 450.0
-    # the eye turns about an eyeball centre that stays put in the base frame while the camera moves: track it
-    # (inverse-variance weighted, memory eyeball_tau_s, forgotten after eyeball_reset_s without a pose and at a new
-    # enable) and use it (1) against the pose's two-fold ambiguity: take the mirror solution when that puts the
-    # eyeball centre nearer the tracked one by eyeball_margin_mm; (2) for the gaze: the direction from the tracked
-    # centre to the iris centre, fused with the pose's normal by their expected errors (the normal's is
-    # normal_sigma_deg for a frontal view, where the ellipse hardly tells the tilt, less when oblique; the iris
-    # centre's is iris_center_sigma_mm across the line of sight). Give it unfiltered poses: a filter in the moving
-    # camera's frame lags, and the arm smooths in the base frame (smoothing_tau_s) anyway.
+    # the eye turns about an eyeball centre that stays put in the base frame while the camera moves: track it from
+    # oblique views (at least eyeball_min_tilt_deg off the line of sight, where the pose's normal is sharp and its
+    # mirror solution far off), inverse-variance weighted with memory eyeball_tau_s, forgotten after
+    # eyeball_reset_s without a pose and at a new enable; use it (1) against the pose's two-fold ambiguity: take
+    # the mirror solution when that puts the eyeball centre nearer the tracked one by eyeball_margin_mm; (2) for
+    # the gaze: the direction from the tracked centre to the iris centre, fused with the pose's normal by their
+    # expected errors (the normal's is normal_sigma_deg for a frontal view, where the ellipse hardly tells the
+    # tilt, less when oblique; the iris centre's is iris_center_sigma_mm across the line of sight). Give it
+    # unfiltered poses: a filter in the moving camera's frame lags; the arm smooths in the base frame anyway.
     eyeball_tracking: bool = True
-    eyeball_tau_s: float = 2.0
+    eyeball_min_tilt_deg: float = 6.0
+    eyeball_tau_s: float = 10.0
     eyeball_margin_mm: float = 0.2
     eyeball_reset_s: float = 1.0
     normal_sigma_deg: float = 1.0
@@ -86,6 +88,7 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             _non_negative(name, getattr(self, name))
         _in_range("min_confidence", self.min_confidence, 0.0, 1.0)
         _in_range("max_gaze_angle_deg", self.max_gaze_angle_deg, 0.0, 90.0)
+        _in_range("eyeball_min_tilt_deg", self.eyeball_min_tilt_deg, 0.0, 60.0)
         _in_range("servo_lookahead_s", self.servo_lookahead_s, 0.03, 0.2)
         _in_range("servo_gain", self.servo_gain, 100.0, 2000.0)
         _in_range("rtde_frequency_hz", self.rtde_frequency_hz, 1.0, 500.0)

@@ -165,10 +165,10 @@ class ArmNode:
         return [("arm/target", ArmTarget(header=header, tcp=pose_to_msg(target), source_seq=eye.header.seq))]
 
     def _gaze(self, eye: EyePose, T_base_cam: FloatArray, center: FloatArray, normal: FloatArray,
-                           now_ns: int) -> tuple[FloatArray, Eyeball | None]:
-        """The normal (camera frame) to act on, and this pose's eyeball-centre sample (None when not tracking):
-        the pose's normal or its mirror solution, whichever agrees with the tracked eyeball centre, fused with the
-        direction from that centre to the iris centre."""
+              now_ns: int) -> tuple[FloatArray, Eyeball | None]:
+        """The normal (camera frame) to act on, and this pose's eyeball-centre sample if it may update the tracked
+        centre: the pose's normal or its mirror solution, whichever agrees with the tracked eyeball centre, fused
+        with the direction from that centre to the iris centre."""
         if not self.cfg.eyeball_tracking or eye.eyeball_center_mm is None:
             return normal, None
         depth = float(np.linalg.norm(center - np.array(eye.eyeball_center_mm)))
@@ -184,32 +184,38 @@ class ArmNode:
                 normal, own = mirror, other
         sigma_n = normal_sigma(normal, center, math.radians(self.cfg.normal_sigma_deg))
         sigma_c = self.cfg.iris_center_sigma_mm
-        sample = Eyeball(own, 1.0 / ((depth * sigma_n) ** 2 + sigma_c**2), now_ns)
+        los = center / np.linalg.norm(center)
+        oblique = float(np.linalg.norm(np.cross(normal, los))) >= math.sin(math.radians(self.cfg.eyeball_min_tilt_deg))
+        sample = Eyeball(own, 1.0 / ((depth * sigma_n) ** 2 + sigma_c**2), now_ns) if oblique else None
         if ball is None:
             return normal, sample
         R, t = T_base_cam[:3, :3], T_base_cam[:3, 3]
         from_ball = center - R.T @ (ball.center - t)
-        var_from_ball = (1.0 / ball.info + sigma_c**2) / depth**2
+        var_from_ball = (1.0 / self._information(ball, now_ns) + sigma_c**2) / depth**2
         fused = fuse_directions(normal, sigma_n**2, from_ball / np.linalg.norm(from_ball), var_from_ball)
         return fused, sample
 
+    def _information(self, ball: Eyeball, now_ns: int) -> float:
+        return ball.info * math.exp(-max(0, now_ns - ball.ns) / (self.cfg.eyeball_tau_s * 1e9))
+
     def eyeball_at(self, now_ns: int) -> Eyeball | None:
-        """The tracked eyeball centre, unless forgotten by ``now_ns``."""
-        ball = self._eyeball
-        if ball is None or now_ns - ball.ns > self.cfg.eyeball_reset_s * 1e9:
+        """The tracked eyeball centre, unless forgotten (no pose for ``eyeball_reset_s``) by ``now_ns``."""
+        if self._eyeball is None or self._eye_ns is None or now_ns - self._eye_ns > self.cfg.eyeball_reset_s * 1e9:
             return None
-        return ball
+        return self._eyeball
 
     def _track_eyeball(self, sample: Eyeball | None, now_ns: int) -> None:
-        """Fold an accepted pose's eyeball centre into the tracked one (older information fades with
-        ``eyeball_tau_s``)."""
-        if sample is None:
-            return
+        """Fold an accepted oblique pose's eyeball centre into the tracked one (older information fades with
+        ``eyeball_tau_s``); only oblique views count: there the normal is sharp and its mirror far off."""
         ball = self.eyeball_at(now_ns)
+        if sample is None:
+            if ball is None:
+                self._eyeball = None
+            return
         if ball is None:
             self._eyeball = sample
             return
-        info = ball.info * math.exp(-max(0, now_ns - ball.ns) / (self.cfg.eyeball_tau_s * 1e9))
+        info = self._information(ball, now_ns)
         total = info + sample.info
         self._eyeball = Eyeball((info * ball.center + sample.info * sample.center) / total, total, now_ns)
 

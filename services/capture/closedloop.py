@@ -5,8 +5,8 @@ camera pose the arm last reported on ``arm/state`` (``ArmState.camera``), so mov
 
 Placement: the first arm state fixes the eye rig (the scenario's world frame) in the base frame: the initial camera
 gets the scenario's start position and optical axis in the rig, and the rig's x axis (the eye's turning axis, "the
-world x axis") is the base x axis. The eye then starts ~225 mm in front of the camera, a little off its axis and
-turned 2 degrees from it, so the arm has to move to face it.
+world x axis") is the base x axis. The eye then starts ~224 mm in front of the camera, near the image centre and
+seen 8 degrees obliquely, so the arm has to move and turn to face it.
 
 Each frame carries the time of the camera pose it was rendered from as its stamp (the exposure time of a real
 camera), so the arm looks up exactly that pose when it turns the eye pose into base coordinates.
