@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from irisnav.bench.arm import enable_arm
+from irisnav.bench.arm import LoopRecording, enable_arm
 from irisnav.bench.stats import pct
 from irisnav.launcher import Supervisor, load_graph
-from schemas import ArmState, DecodeError, EyePose, EyeTruth, Health, Message, decode_any
 from services.common.bus import zenoh_config
 from services.common.errors import BadInput
 from services.common.geometry import angle_between_deg
@@ -27,28 +26,8 @@ from services.common.topics import Keys
 log = logging.getLogger("irisnav.demo")
 
 
-class Summary:
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.eyes: dict[int, EyePose] = {}
-        self.truth: dict[int, EyeTruth] = {}
-        self.arm: list[ArmState] = []
-        self.health: dict[str, Health] = {}
-
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            msg: Message = decode_any(sample.payload.to_bytes(), str(sample.encoding))
-        except DecodeError:
-            return
-        with self.lock:
-            if isinstance(msg, EyePose):
-                self.eyes[msg.header.seq] = msg
-            elif isinstance(msg, EyeTruth):
-                self.truth[msg.header.seq] = msg
-            elif isinstance(msg, ArmState):
-                self.arm.append(msg)
-            elif isinstance(msg, Health):
-                self.health[msg.service] = msg
+class Summary(LoopRecording):
+    """What the demo saw (eye poses, truth, arm states, health, as the arm bench records them)."""
 
     def report(self) -> str:
         with self.lock:
@@ -129,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         enabler = None
         if any(p.name == "arm" for p in graph.process):  # the operator's enable, once the arm reports
             enabler = threading.Thread(target=enable_arm, daemon=True, args=(
-                session, keys, lambda: bool(summary.arm) and summary.arm[-1].enabled, 120.0, sup.stop),
+                session, keys, summary.arm_enabled, 120.0, sup.stop),
                 kwargs={"operator": "demo"})
             enabler.start()
         rc = sup.run(args.duration)
