@@ -6,8 +6,27 @@ from __future__ import annotations
 from pathlib import Path
 
 from schemas import (
-    ArmEnable, ArmState, ArmTarget, Box, CameraCalibration, CompressedImage, Crop, EllipseMsg, EyePose, EyeTruth, Header,
-    Health, IrisFit, Message, Pose, Quaternion, RawImage, Regions, StageStamp, Vector3, encode,
+    ArmEnable,
+    ArmState,
+    ArmTarget,
+    Box,
+    CameraCalibration,
+    CompressedImage,
+    Crop,
+    EllipseMsg,
+    EyePose,
+    EyeTruth,
+    Header,
+    Health,
+    IrisFit,
+    Message,
+    Pose,
+    Quaternion,
+    RawImage,
+    Regions,
+    StageStamp,
+    Vector3,
+    encode,
 )
 
 HEADER = Header(seq=42, stamp_ns=1_765_000_000_123_456_789, frame_id="camera",
@@ -17,7 +36,8 @@ POSE = Pose(Vector3(100.0, -20.0, 300.0), Quaternion(0.0, 0.0, 0.0, 1.0))
 
 def samples() -> dict[str, Message]:
     return {
-        "RawImage": RawImage(header=HEADER, width=4, height=2, encoding="bgr8", step=12, data=memoryview(bytes(range(24)))),
+        "RawImage": RawImage(header=HEADER, width=4, height=2, encoding="bgr8", step=12,
+                             data=memoryview(bytes(range(24)))),
         "CompressedImage": CompressedImage(header=HEADER, format="jpeg", data=b"\xff\xd8\xff\xe0fakejpeg"),
         "CameraCalibration": CameraCalibration(header=HEADER, width=1920, height=1080, D=(0.0,) * 5,
                                                K=(1400.0, 0.0, 959.5, 0.0, 1400.0, 539.5, 0.0, 0.0, 1.0)),
