@@ -8,7 +8,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from schemas import ArmState, CameraCalibration, DecodeError, EyePose, IrisFit, Regions
+from schemas import ArmState, CameraCalibration, DecodeError
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
 from services.capture.sources import ArmFollower, Source, open_source
@@ -54,23 +54,6 @@ def load_calibration(path: str) -> CameraCalibration:
         return parse_calibration(text)
     except CalibrationError as exc:
         raise BadInput(f"calibration file {p}: {exc}") from None
-
-
-def _wait_ack(svc: Service, seq: int, timeout_s: float) -> bool:
-    """Wait until the ack topic carries ``seq`` (or a later frame)."""
-    deadline = time.monotonic() + timeout_s
-    while not svc.stop.is_set():
-        item = svc.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
-        if item is None:
-            return False
-        try:
-            msg = decode_for_topic(item)
-        except ValueError:
-            svc.counters["rejected.ack"] += 1
-            continue
-        if isinstance(msg, EyePose | IrisFit | Regions) and msg.header.seq >= seq:
-            return True
-    return False
 
 
 def _follow_arm(svc: Service, source: ArmFollower, wait_s: float) -> bool:
@@ -131,7 +114,7 @@ def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) 
         if truth is not None:
             outs.append(("truth", truth_message(truth, outs[-1][1].header)))
         publish_traced(svc, "capture", outs, wall)
-        if cfg.ack and not _wait_ack(svc, node.seq - 1, cfg.ack_timeout_s):
+        if cfg.ack and not svc.wait_ack(cfg.ack, node.seq - 1, cfg.ack_timeout_s):
             svc.counters["ack_timeout"] += 1
             svc.log.warning("no ack for frame %d within %.1f s", node.seq - 1, cfg.ack_timeout_s)
         if period:

@@ -95,6 +95,24 @@ class Service:
     def subscribe(self, topic: str, policy: Literal["latest", "queue"] = "latest", maxlen: int = 64) -> None:
         self._subs.append(subscribe(self.session, self.keys, self.inbox, topic, policy, maxlen))
 
+    def wait_ack(self, topic: str, seq: int, timeout_s: float) -> bool:
+        """Lockstep: wait until ``topic`` (subscribed as a queue) carries frame ``seq`` or a later one."""
+        deadline = time.monotonic() + timeout_s
+        while not self.stop.is_set():
+            item = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+            if item is None:
+                return False
+            if item.topic != topic:
+                continue
+            try:
+                msg = decode_for_topic(item)
+            except DecodeError:
+                self.counters["rejected.ack"] += 1
+                continue
+            if msg.header.seq >= seq:
+                return True
+        return False
+
     def all_counters(self, *extra: collections.Counter[str]) -> dict[str, int]:
         """The shell's, inbox's and publisher's counters, plus the node's own (a node counting the
         same ``received.*`` / ``published.*`` keys does not double them)."""

@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import zenoh
 
 from schemas import DecodeError, decode_any
-from services.common.bus import add_bus_args, decode_for_topic
+from services.common.bus import add_bus_args
 from services.common.errors import BadInput
 from services.common.run import Service, open_service, service_main
 from services.common.topics import CAMERA_TOPICS, ROOT, check_name
@@ -71,22 +71,6 @@ def remap_cell(key: str, cell: str) -> str:
     return f"{ROOT}/{check_name('cell', cell)}/{split_cell(key)[1]}"
 
 
-def _wait_ack(svc: Service, seq: int, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not svc.stop.is_set():
-        item = svc.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
-        if item is None:
-            return False
-        try:
-            msg = decode_for_topic(item)
-        except DecodeError:
-            svc.counters["rejected.ack"] += 1
-            continue
-        if msg.header.seq >= seq:
-            return True
-    return False
-
-
 def _wait_matching(svc: Service, pubs: dict[str, zenoh.Publisher], timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     waiting = dict(pubs)
@@ -128,7 +112,7 @@ class Replayer:
             seq = decode_any(m.payload, m.encoding).header.seq
         except DecodeError:
             return
-        if not _wait_ack(self.svc, seq, self.args.ack_timeout_s):
+        if not self.svc.wait_ack(self.args.ack, seq, self.args.ack_timeout_s):
             self.svc.counters["ack_timeout"] += 1
             self.svc.log.warning("no %s for frame %d within %.1f s", self.args.ack, seq, self.args.ack_timeout_s)
 
