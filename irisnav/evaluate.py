@@ -96,12 +96,20 @@ def run_scene(name: str, frames: int, model: str | None, progress: bool = True) 
 
 
 def tracking_figures(results: list[FrameResult]) -> dict[str, Any]:
+    """Lost frames and the centre error (the paper's 2D tables), and the exact pose's gaze error and flips
+    (error > ``FLIP_DEG``: the wrong one of the two solutions) over the tracked frames."""
     errs = [r.centre_error_px() for r in results]
     kept = [e for e in errs if e is not None and e <= LOST_PX]
+    gaze = [g for g in (r.gaze_error_deg("exact") for r in results) if g is not None]
+    fine = [g for g in gaze if g <= FLIP_DEG]
+
+    def r4(values: list[float], f: Any) -> float | None:
+        return round(float(f(values)), 4) if values else None
+
     return {"frames": len(results), "lost": len(results) - len(kept),
-            "mean_px": round(float(np.mean(kept)), 4) if kept else None,
-            "std_px": round(float(np.std(kept)), 4) if kept else None,
-            "max_px": round(float(np.max(kept)), 4) if kept else None}
+            "mean_px": r4(kept, np.mean), "std_px": r4(kept, np.std), "max_px": r4(kept, np.max),
+            "gaze_mean_deg": r4(fine, np.mean), "gaze_max_deg": r4(fine, np.max),
+            "flips": len(gaze) - len(fine)}
 
 
 def yaw_of(n: Sequence[float]) -> float:
@@ -177,10 +185,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     figures: dict[str, Any] = {"tracking": {}, "orientation": {}}
     for name in args.scenes:
         figures["tracking"][name] = tracking_figures(run_scene(name, args.frames, args.model))
-    rows = [[n, f["frames"], f["lost"], f["mean_px"], f["std_px"], f["max_px"]]
+    rows = [[n, f["frames"], f["lost"], f["mean_px"], f["std_px"], f["max_px"], f["gaze_mean_deg"], f["flips"]]
             for n, f in figures["tracking"].items()]
-    print(table("iris centre tracking (lost = untracked or > 30 px; error over frames not lost)",
-                ["scene", "frames", "lost", "mean px", "std px", "max px"], rows))
+    print(table("iris centre tracking (lost = untracked or > 30 px; error over frames not lost) and exact gaze "
+                f"error (flips: > {FLIP_DEG:g} deg, excluded from the mean)",
+                ["scene", "frames", "lost", "mean px", "std px", "max px", "gaze deg", "flips"], rows))
     if args.orientation_scene:
         res = run_scene(args.orientation_scene, args.frames, args.model)
         orient = orientation_figures(res)

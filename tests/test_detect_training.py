@@ -60,6 +60,32 @@ def test_task_aligned_assignment_picks_cells_inside_the_box() -> None:
     assert float(t.scores[0, ~fg].abs().sum()) == 0.0
 
 
+def test_a_box_smaller_than_a_cell_still_gets_a_positive() -> None:
+    from services.detect.training.loss import assign
+    from services.detect.training.model import anchor_points
+
+    pts, strides = anchor_points((64, 64))
+    px = pts * strides[:, None]
+    n = px.shape[0]
+    # 2.5 px, holding no cell centre (stride 8: 20, 28; stride 16: 24, 40; stride 32: 16, 48)
+    gt = torch.tensor([[[25.0, 25.0, 27.5, 27.5]]])
+    pred = torch.cat([px - 3, px + 3], -1)[None]
+    scores = torch.full((1, n, 2), 0.5)
+    args = (scores, pred, px, torch.tensor([[0]]), gt, torch.tensor([[True]]))
+    strict = assign(*args, topk=3)
+    assert int(strict.fg.sum()) == 0  # no cell centre lies inside: the old rule never trains on it
+    grown = assign(*args, topk=3, strides=strides)
+    fg = grown.fg[0]
+    assert 1 <= int(fg.sum()) <= 3
+    # only cells whose own cell contains the box centre (26.25, 26.25) are candidates
+    assert bool(((px[fg] - 26.25).abs() < strides[fg, None] / 2).all())
+    # a box larger than every cell keeps exactly the inside-the-box rule
+    big = torch.tensor([[[8.0, 8.0, 40.0, 40.0]]])
+    a = assign(scores, pred, px, torch.tensor([[0]]), big, torch.tensor([[True]]), topk=5)
+    b = assign(scores, pred, px, torch.tensor([[0]]), big, torch.tensor([[True]]), topk=5, strides=strides)
+    assert torch.equal(a.fg, b.fg) or bool(((px[b.fg[0]] > 8) & (px[b.fg[0]] < 40)).all())
+
+
 def test_average_precision_cases() -> None:
     gts = [[(0, 0.0, 0.0, 10.0, 10.0)], [(0, 20.0, 20.0, 30.0, 30.0)]]
     perfect = [[Detection(0, 0.9, 0, 0, 10, 10)], [Detection(0, 0.8, 20, 20, 30, 30)]]

@@ -287,6 +287,25 @@ def test_no_iris_in_the_box_is_not_found(paper360: list[Shot]) -> None:
     assert not r.found and r.reason and r.confidence == 0.0
 
 
+def test_eyeball_silhouette_is_not_taken_for_the_iris() -> None:
+    """A detector box around the whole eyeball on a bright, over-exposed backdrop: the silhouette's rim (bright
+    sclera inside, a dark contact shadow then white outside) has a strong dark->bright edge all round; the
+    interior-contrast check turns it down, so the fit finds the iris or nothing -- never the eyeball."""
+    scene = get_scene("glare720")
+    for i in (0, 3, 6):
+        img, truth = scene.render(i, 100)
+        assert truth.sclera_box is not None
+        x0, y0, x1, y1 = truth.sclera_box
+        box = (x0 - 4.0, y0 - 4.0, x1 + 4.0, y1 + 4.0)  # as loose as the detector's worst boxes
+        r = fit(shoot(img, truth, box))
+        if r.found:
+            assert centre_error(r.ellipse, truth) < 3.0, (i, r)
+        else:
+            assert r.reason == "bright_inside" and r.confidence == 0.0, (i, r)
+        without = fit(shoot(img, truth, box), msgspec.structs.replace(CFG, interior_contrast=-1.0))
+        assert without.found and without.ellipse is not None and without.ellipse.a > 1.5 * truth.iris.a, (i, without)
+
+
 # ------------------------------------------------------------------------------ sclera centre
 
 

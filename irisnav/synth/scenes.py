@@ -279,6 +279,78 @@ def _arm1080() -> Scene:
                  pitch_sweep(), PAPER_LOOK, paper_lighting, seed=1084)
 
 
+# ------------------------------------------------------------------------------------- generality checks
+# Scenes that no part of the pipeline was tuned on (the detector trains on random frames, the fit and pose were
+# developed on the scenes above): other resolutions, gaze to 40 degrees, a far eye, glare, dim and warm light.
+
+
+def _warm_two_lights(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    lights = (Light(direction=(-0.6, -0.3, -1.0), intensity=0.5, specular=200.0, spec_width=0.05),
+              Light(direction=(0.5, 0.2, -1.0), intensity=0.3, specular=150.0, spec_width=0.02))
+    return paper_lighting(textures, t, camera, lights=lights, level=0.7 + 0.6 * t, color_gain=(0.85, 1.0, 1.15),
+                          jpeg_quality=85)
+
+
+def _dim_noisy(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    return paper_lighting(textures, t, camera, level=0.6, noise_sigma=3.5, shot_noise=0.15, vignetting=0.4)
+
+
+def _far_blur(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    return paper_lighting(textures, t, camera, blur_sigma_px=0.9, noise_sigma=2.0)
+
+
+def _glare(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    s = camera.width / 1920.0
+    lights = tuple(Light(direction=d, intensity=0.45, specular=255.0, spec_width=0.08)
+                   for d in ((0.0, -0.4, -1.0), (0.35, 0.1, -1.0), (-0.3, 0.25, -1.0)))
+    band = ShadowBand(angle_deg=55.0, offset_px=(-500.0 + 1000.0 * t) * s, width_px=120.0 * s, softness_px=8.0 * s,
+                      depth=0.6)
+    return paper_lighting(textures, t, camera, lights=lights, level=1.35, shadows=(band,))
+
+
+def _lids_shadow(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+    lids = Lids(half_width_deg=48.0, upper_deg=16.0, lower_deg=22.0, tilt_deg=-8.0, lash_darkening=0.7, shadow=0.4)
+    return replace(_strong_shadow(textures, t, camera), lids=lids, backdrop_depth_mm=4.0)
+
+
+FAR_CENTER = np.array([-20.0, 12.0, 260.0 + LIMBUS_DEPTH_MM])
+LIDS_CENTER = np.array([-30.0, 18.0, 118.0])
+
+
+def _yaw40_960() -> Scene:
+    look = Look(iris_color=IRIS_COLORS["dark_brown"], backdrop="skin", backdrop_color=BACKDROP_COLORS["skin_dark"])
+    return Scene("yaw40_960", "check: 960x540, eye turning -40..+40 deg about y, dark brown iris on dark skin, two "
+                 "warm lights brightening over the clip, JPEG", camera_for(960, 540), _eyeball_at(90.0),
+                 yaw_sweep(half_range_deg=40.0), look, _warm_two_lights, seed=960)
+
+
+def _pitch40_1280() -> Scene:
+    look = Look(iris_color=IRIS_COLORS["green"], backdrop="drape", backdrop_color=BACKDROP_COLORS["drape_green"])
+    return Scene("pitch40_1280", "check: 1280x720, eye turning -40..+40 deg about x (up and down), dim noisy light",
+                 camera_for(1280, 720), _eyeball_at(85.0), pitch_sweep(half_range_deg=40.0), look, _dim_noisy,
+                 seed=1280)
+
+
+def _far1080() -> Scene:
+    return Scene("far1080", "check: 1920x1080, a far, off-axis eye (iris ~60 px across), slightly blurred",
+                 camera_for(1920, 1080), tuple(FAR_CENTER.tolist()),  # type: ignore[arg-type]
+                 figure_eight(FAR_CENTER, 30.0, 15.0), Look(iris_color=IRIS_COLORS["light_blue"]), _far_blur,
+                 seed=1085)
+
+
+def _glare720() -> Scene:
+    look = Look(iris_color=IRIS_COLORS["grey"], backdrop="plain", backdrop_color=BACKDROP_COLORS["grey"])
+    return Scene("glare720", "check: 1280x720, over-exposed with three large corneal reflections and a sharp "
+                 "shadow crossing", camera_for(1280, 720), _eyeball_at(80.0), yaw_sweep(), look, _glare, seed=723)
+
+
+def _lidsoff1080() -> Scene:
+    look = Look(iris_color=IRIS_COLORS["hazel"], backdrop="skin", backdrop_color=BACKDROP_COLORS["skin_light"])
+    return Scene("lidsoff1080", "check: 1920x1080, off-axis eye behind tilted eyelids with a strong shadow sweeping "
+                 "across", camera_for(1920, 1080), tuple(LIDS_CENTER.tolist()),  # type: ignore[arg-type]
+                 figure_eight(LIDS_CENTER, 30.0, 12.0), look, _lids_shadow, seed=1086)
+
+
 # ------------------------------------------------------------------------------------- closed-loop arm scenarios
 
 ARM_FPS = 20.0
@@ -467,6 +539,11 @@ SCENES: dict[str, Callable[[], Scene]] = {
     "offcentre1080": _offcentre1080,
     "darkiris720": _darkiris720,
     "arm1080": _arm1080,
+    "yaw40_960": _yaw40_960,
+    "pitch40_1280": _pitch40_1280,
+    "far1080": _far1080,
+    "glare720": _glare720,
+    "lidsoff1080": _lidsoff1080,
     "arm640steps": lambda: _arm640steps().scene,
     "arm640short": lambda: _arm640short().scene,
     "arm640sweep": lambda: _arm640sweep().scene,

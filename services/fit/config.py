@@ -66,6 +66,10 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """the gate applies only to fits whose support is below this fraction of the rays"""
 
     # acceptance
+    interior_contrast: float = 0.06
+    """least median (outside - inside) / outside of the image just outside (1.1-1.25) and inside (0.75-0.9 of
+    the way from the centre) the inlier edges: the iris is darker than the sclera around it, even over-exposed;
+    an eyeball's silhouette is not"""
     min_inliers: int = 16
     min_inlier_fraction: float = 0.2
     """least (whiteness-weighted) inlier support as a fraction of the rays"""
@@ -113,6 +117,8 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             ("max_size_ratio", self.max_size_ratio > self.min_size_ratio,
              f"must exceed min_size_ratio ({self.min_size_ratio})"),
             ("min_axis_ratio", self.min_axis_ratio <= 1.0, "must be <= 1"),
+            ("interior_contrast", math.isfinite(self.interior_contrast) and -1.0 <= self.interior_contrast < 1.0,
+             "must be in [-1, 1) (-1 turns the check off)"),
         ]
         for name, ok, why in checks:
             if not ok:

@@ -371,7 +371,32 @@ def _refine(patch: _Patch, start: Ellipse, radius: float, threshold: float, prio
     inl = (d < threshold) & (wts > 0.5)
     if inl.sum() < 5:
         return None, "too_few_inliers"
-    return _Candidate(e, int(inl.sum()), float(np.sqrt(np.mean(d[inl] ** 2))), float(wts[d < threshold].sum())), ""
+    cand = _Candidate(e, int(inl.sum()), float(np.sqrt(np.mean(d[inl] ** 2))), float(wts[d < threshold].sum()))
+    if _interior_contrast(patch, e, pts[inl]) < cfg.interior_contrast:
+        return cand, "bright_inside"
+    return cand, ""
+
+
+def _interior_contrast(patch: _Patch, e: Ellipse, edges: FloatArray) -> float:
+    """Median, over the inlier edge points, of how much darker the image is inside the ellipse (the mean at
+    0.75, 0.83 and 0.9 of the way from the centre to the edge point: iris stroma, clear of the pupil) than
+    outside it (at 1.1, 1.17 and 1.25 of the way: sclera), relative to the outside: 0.1-0.8 for a limbus. An
+    eyeball's silhouette, a lid margin or a shadow's edge has sclera or skin on both sides (about 0 or less),
+    however strong its own local edge is. A ratio, so a shadow over both sides does not change it. Rays
+    reaching outside the patch are left out (-1 if none are left)."""
+    if len(edges) == 0:
+        return -1.0
+    c = np.array([e.cx - patch.x0, e.cy - patch.y0])
+    rel = edges - np.array([patch.x0, patch.y0]) - c
+    scales = (0.75, 0.83, 0.9, 1.1, 1.17, 1.25)
+    pts = np.concatenate([c + f * rel for f in scales]).astype(np.float32)
+    v = cv2.remap(patch.img, pts[:, :1], pts[:, 1:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=math.nan).reshape(len(scales), -1).astype(np.float64)
+    inside, outside = v[:3].mean(axis=0), v[3:].mean(axis=0)
+    ok = np.isfinite(inside) & np.isfinite(outside)
+    if not ok.any():
+        return -1.0
+    return float(np.median((outside[ok] - inside[ok]) / np.maximum(outside[ok], 32.0)))
 
 
 def _edge_points(patch: _Patch, e: Ellipse, half: float, cfg: FitConfig) -> tuple[FloatArray, FloatArray]:

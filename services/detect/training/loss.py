@@ -43,16 +43,23 @@ class Assigned:
 
 @torch.no_grad()
 def assign(scores: Tensor, boxes: Tensor, points: Tensor, gt_cls: Tensor, gt_box: Tensor, gt_mask: Tensor,
-           topk: int = 10, alpha: float = 0.5, beta: float = 6.0, eps: float = 1e-9) -> Assigned:
+           topk: int = 10, alpha: float = 0.5, beta: float = 6.0, eps: float = 1e-9,
+           strides: Tensor | None = None) -> Assigned:
     """Task-aligned assignment. ``scores`` B x N x nc (sigmoid), ``boxes`` B x N x 4 predicted xyxy pixels,
-    ``points`` N x 2 cell centres in pixels, ``gt_*`` B x M (class, xyxy box, valid)."""
+    ``points`` N x 2 cell centres in pixels, ``gt_*`` B x M (class, xyxy box, valid).
+
+    Candidates are the cells whose centre lies inside the box. With ``strides`` (N, each cell's stride), a
+    box smaller than a cell is first grown about its centre to one cell: otherwise an iris of a few pixels
+    (a 40 px iris in a 1080p frame is 7 px after the letterbox) can fall between the stride-8 centres and is
+    never a positive, so the model can never learn it."""
     b, n, nc = scores.shape
     m = gt_box.shape[1]
     if m == 0:
         return Assigned(torch.zeros_like(boxes), torch.zeros_like(scores), torch.zeros(b, n, dtype=torch.bool))
-    lt = points[None, None] - gt_box[:, :, None, :2]
-    rb = gt_box[:, :, None, 2:] - points[None, None]
-    inside = torch.cat([lt, rb], -1).amin(-1) > eps  # B x M x N
+    centre = (gt_box[..., :2] + gt_box[..., 2:]) / 2.0  # B x M x 2
+    half = (gt_box[..., 2:] - gt_box[..., :2]) / 2.0
+    half = half[:, :, None] if strides is None else torch.maximum(half[:, :, None], strides[None, None, :, None] / 2.0)
+    inside = (half - (points[None, None] - centre[:, :, None]).abs()).amin(-1) > eps  # B x M x N
     valid = inside & gt_mask[:, :, None]
     cls_idx = gt_cls.long().clamp(0, nc - 1)
     cls_score = scores.transpose(1, 2).gather(1, cls_idx[:, :, None].expand(-1, -1, n))  # B x M x N
@@ -93,7 +100,7 @@ class DetectionLoss:
         s = strides[None, :, None]
         pred_box = torch.cat([px - dist[..., :2] * s, px + dist[..., 2:] * s], -1)
         scores = cls_logits.sigmoid()
-        t = assign(scores.detach().float(), pred_box.detach(), px, gt_cls, gt_box, gt_mask)
+        t = assign(scores.detach().float(), pred_box.detach(), px, gt_cls, gt_box, gt_mask, strides=strides)
         total_scores = t.scores.sum().clamp(min=1.0)
         loss_cls = F.binary_cross_entropy_with_logits(cls_logits, t.scores, reduction="sum") / total_scores
         if t.fg.any():
