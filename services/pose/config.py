@@ -8,7 +8,7 @@ from typing import Literal
 
 import msgspec
 
-from services.pose.core import FilterParams
+from services.pose.core import AmbiguityParams, FilterParams
 
 
 class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -20,7 +20,11 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     - ``frontal_deg`` / ``min_separation_px``: below these (angle between the two candidate normals,
       pixel distance between their projected eyeball centres) the sclera cannot tell the candidates
       apart and continuity with the previous normal decides.
-    - ``continuity_timeout_s``: the previous normal is forgotten after this long without a pose.
+    - ``continuity_timeout_s``: the solution tracks and the filter are forgotten after this long without a pose.
+    - ``sclera_sigma_frac`` / ``ambiguity_evidence_clip`` / ``ambiguity_memory``: the sequential test between
+      the two solution tracks (see ``core.track_ambiguity``): the sclera centre's uncertainty as a fraction of
+      the ellipse's semi-major axis, the most log-odds one frame's sclera can add, and the log-odds kept per
+      frame with new evidence.
     - ``filter_*``: One-Euro smoothing of centre and normal (see ``core.FilterParams``); lag is at
       most ``1 / (2 pi filter_min_cutoff_hz)`` s (31.8 ms for 5 Hz: under one frame at 30 Hz).
     - ``consistency_mm`` / ``consistency_deg``: the frame-to-frame change (raw measurement against the
@@ -38,6 +42,9 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     frontal_deg: float = 5.0
     min_separation_px: float = 4.0
     continuity_timeout_s: float = 0.5
+    sclera_sigma_frac: float = 0.25
+    ambiguity_evidence_clip: float = 2.0
+    ambiguity_memory: float = 0.9
     filter_enabled: bool = True
     filter_min_cutoff_hz: float = 5.0
     filter_beta_center: float = 0.05
@@ -69,6 +76,17 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         _check("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
                f"must exceed iris_radius_mm={self.iris_radius_mm}")
         _check("max_tilt_deg", self.max_tilt_deg, lambda v: 0 < v < 90, "must be in (0, 90)")
+        _check("sclera_sigma_frac", self.sclera_sigma_frac, lambda v: v > 0, "must be positive")
+        _check("ambiguity_evidence_clip", self.ambiguity_evidence_clip, lambda v: v > 0, "must be positive")
+        _check("ambiguity_memory", self.ambiguity_memory, lambda v: 0 < v <= 1, "must be in (0, 1]")
+
+    def ambiguity_params(self) -> AmbiguityParams:
+        return AmbiguityParams(
+            eyeball_radius_mm=self.eyeball_radius_mm, iris_radius_mm=self.iris_radius_mm,
+            frontal_deg=self.frontal_deg, min_separation_px=self.min_separation_px,
+            sclera_sigma_frac=self.sclera_sigma_frac, evidence_clip=self.ambiguity_evidence_clip,
+            memory=self.ambiguity_memory, timeout_s=self.continuity_timeout_s,
+        )
 
     def filter_params(self) -> FilterParams:
         return FilterParams(

@@ -270,6 +270,116 @@ def _decide(candidates: Candidates, costs: list[float], spread: float, rule: Rul
     return Choice(candidates[i], i, rule, float(min(1.0, max(0.0, margin))), separation)
 
 
+@dataclass(frozen=True)
+class AmbiguityParams:
+    """Settings of :func:`track_ambiguity`.
+
+    ``sclera_sigma_frac``: the sclera centre's uncertainty as a fraction of the iris ellipse's semi-major axis
+    (px); ``evidence_clip``: the most one frame's sclera centre can add to the log-odds (so a few frames with
+    a wrong sclera box cannot flip a long-held choice); ``memory``: the log-odds kept per frame that brings new
+    sclera evidence (so consistent evidence overturns a wrong start within a few frames); ``max_log_odds``:
+    the most certainty kept; ``timeout_s``: the history is forgotten after this long without a pose.
+    ``eyeball_sigma_mm`` / ``eyeball_evidence_clip``: the eyeball centre stays put (or moves smoothly with the
+    camera) while the eye turns; the candidate whose implied eyeball centre is nearer the tracked one (an
+    alpha-beta filter, gains ``eyeball_alpha`` / ``eyeball_beta``, of the chosen centres) gains up to this much
+    log-odds per frame. It decides near frontal views, where a sclera box off by a few pixels points to the
+    wrong candidate, and is clipped below ``evidence_clip`` so that a consistent sclera centre still corrects a
+    wrong start."""
+
+    eyeball_radius_mm: float = 12.0
+    iris_radius_mm: float = 5.9
+    frontal_deg: float = 5.0
+    min_separation_px: float = 4.0
+    sclera_sigma_frac: float = 0.25
+    evidence_clip: float = 2.0
+    memory: float = 0.9
+    max_log_odds: float = 12.0
+    timeout_s: float = 0.5
+    eyeball_sigma_mm: float = 1.5
+    eyeball_evidence_clip: float = 1.0
+    eyeball_alpha: float = 0.2
+    eyeball_beta: float = 0.02
+
+
+@dataclass(frozen=True)
+class AmbiguityState:
+    """The two solution tracks, followed by their implied eyeball centres (mm), the log-odds that the
+    first (``eyeballs[0]``) is the true one, and which one was taken, at time ``t_s``."""
+
+    t_s: float
+    eyeballs: tuple[FloatArray, FloatArray]
+    log_odds: float
+    chosen: int
+    eyeball: FloatArray
+    """the tracked eyeball centre (mm) and its velocity (mm/s)"""
+    eyeball_velocity: FloatArray
+
+
+def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera_center_px: tuple[float, float] | None,
+                    K: FloatArray, a_px: float, t_s: float, p: AmbiguityParams) -> tuple[Choice, AmbiguityState]:
+    """Resolve the two-fold ambiguity over time: a sequential test between the two solution tracks.
+
+    Each frame's candidates are matched to the two tracks by their implied eyeball centres (the true
+    eyeball centre stays put as the eye turns, the mirror solution's moves away from it, so the matching holds
+    through frontal views, where the normals cross). The sclera centre adds evidence to the log-odds of the
+    tracks: ``(d_1^2 - d_0^2) / (2 sigma^2)`` with ``d_i`` its pixel distance to each candidate's projected
+    eyeball centre and ``sigma = sclera_sigma_frac * a_px``, clipped to ``evidence_clip``; it is used only
+    where it can tell the candidates apart (as in :func:`choose_solution`). The tracked eyeball centre adds
+    the same kind of evidence in mm (``eyeball_sigma_mm``, clipped to ``eyeball_evidence_clip``). With no
+    history the first frame decides as :func:`choose_solution` does without a previous normal.
+
+    ``Choice.rule`` is "sclera" when this frame's sclera agrees with the decision and outweighs the eyeball
+    centre's evidence, "continuity" when the track's history carries it, "none" when nothing decides
+    (candidate 0; with history but no evidence yet, the track taken before); ``margin = tanh(|log-odds| / 2)``
+    (the posterior's 2p - 1).
+    """
+    eyeballs = tuple(implied_eyeball_center(c.center, c.normal, p.eyeball_radius_mm, p.iris_radius_mm)
+                     for c in candidates)
+    separation = angle_between_deg(candidates[0].normal, candidates[1].normal)
+    prior, followed = 0.0, None  # followed: the candidate on the track taken last time
+    predicted: FloatArray | None = None
+    dt = 0.0 if state is None else t_s - state.t_s
+    if state is not None and 0.0 < dt <= p.timeout_s:
+        a, b = state.eyeballs
+        same = float(np.linalg.norm(eyeballs[0] - a) + np.linalg.norm(eyeballs[1] - b))
+        swap = float(np.linalg.norm(eyeballs[0] - b) + np.linalg.norm(eyeballs[1] - a))
+        prior = state.log_odds if same <= swap else -state.log_odds
+        followed = state.chosen if same <= swap else 1 - state.chosen
+        predicted = state.eyeball + state.eyeball_velocity * dt
+    still = 0.0  # evidence from the eyeball centre staying where it was
+    if predicted is not None:
+        e0, e1 = (float(np.sum((e - predicted) ** 2)) for e in eyeballs)
+        still = float(np.clip((e1 - e0) / (2.0 * p.eyeball_sigma_mm**2), -p.eyeball_evidence_clip,
+                              p.eyeball_evidence_clip))
+    evidence = 0.0
+    if sclera_center_px is not None and separation >= p.frontal_deg:
+        projected = [_project(e, K) for e in eyeballs]
+        if float(np.linalg.norm(projected[0] - projected[1])) >= p.min_separation_px:
+            s = np.asarray(sclera_center_px, dtype=np.float64)
+            d0, d1 = (float(np.linalg.norm(q - s)) for q in projected)
+            sigma = max(p.sclera_sigma_frac * a_px, 1.0)
+            evidence = float(np.clip((d1 * d1 - d0 * d0) / (2.0 * sigma * sigma), -p.evidence_clip, p.evidence_clip))
+    new = evidence + still
+    log_odds = float(np.clip((p.memory * prior if new else prior) + new, -p.max_log_odds, p.max_log_odds))
+    undecided = followed if followed is not None else 0
+    index = undecided if log_odds == 0.0 else (0 if log_odds > 0.0 else 1)
+    if evidence and (evidence > 0) == (index == 0) and abs(evidence) >= abs(still):
+        rule: Rule = "sclera"
+    elif followed is not None:
+        rule = "continuity"
+    else:
+        rule = "none"
+    choice = Choice(candidates[index], index, rule, math.tanh(abs(log_odds) / 2.0), separation)
+    chosen = eyeballs[index]
+    if predicted is None or state is None:
+        eyeball, velocity = chosen, np.zeros(3)
+    else:
+        residual = chosen - predicted
+        eyeball = predicted + p.eyeball_alpha * residual
+        velocity = state.eyeball_velocity + (p.eyeball_beta / dt) * residual
+    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, eyeball, velocity)
+
+
 def _project(p: FloatArray, K: FloatArray) -> FloatArray:
     q = K @ p
     return np.asarray(q[:2] / q[2], dtype=np.float64)

@@ -22,16 +22,17 @@ from schemas import CameraCalibration, EllipseMsg, EyePose, IrisFit, Message
 from services.common.geometry import Ellipse, FloatArray, angle_between_deg
 from services.pose.config import PoseConfig
 from services.pose.core import (
+    AmbiguityState,
     CirclePose,
     PoseError,
     PoseFilterState,
-    choose_solution,
     exact_pose,
     filter_pose,
     implied_eyeball_center,
     paper_pose,
     pose_confidence,
     predict_pose,
+    track_ambiguity,
     undistort_ellipse,
     undistort_point,
 )
@@ -63,6 +64,10 @@ class Camera:
     def distorted(self) -> bool:
         return bool(np.any(self.D != 0.0))
 
+    def same_as(self, other: Camera) -> bool:
+        return (self.width, self.height) == (other.width, other.height) and bool(
+            np.array_equal(self.K, other.K) and np.array_equal(self.D, other.D))
+
 
 class PoseNode:
     """``handle("camera_info", CameraCalibration)`` -> []; ``handle("iris", IrisFit)`` -> [("eye", EyePose)]."""
@@ -74,6 +79,8 @@ class PoseNode:
         self._filter_params = self.config.filter_params()
         self._camera: Camera | None = None
         self._filter: PoseFilterState | None = None  # kept even with filter_enabled=False: history
+        self._ambiguity: AmbiguityState | None = None
+        self._ambiguity_params = self.config.ambiguity_params()
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         self.counters[f"received.{topic}"] += 1
@@ -92,11 +99,15 @@ class PoseNode:
 
     def _set_camera(self, msg: CameraCalibration) -> None:
         try:
-            self._camera = _camera_from(msg)
+            camera = _camera_from(msg)
         except Rejected as exc:
             self._reject(exc)
             return
-        self._filter = None
+        if self._camera is None or not self._camera.same_as(camera):
+            # capture repeats camera_info every N frames: only a new calibration restarts the history
+            self._filter = None
+            self._ambiguity = None
+        self._camera = camera
 
     # ------------------------------------------------------------------ iris -> eye
 
@@ -128,11 +139,8 @@ class PoseNode:
         candidates = _pose_step(solve, ellipse, cam.K, cfg.iris_radius_mm)
         t_s = msg.header.stamp_ns * 1e-9
         history = self._recent_history(t_s)
-        choice = choose_solution(
-            candidates, sclera_und, cam.K, history.unit_normal if history else None,
-            eyeball_radius_mm=cfg.eyeball_radius_mm, iris_radius_mm=cfg.iris_radius_mm,
-            frontal_deg=cfg.frontal_deg, min_separation_px=cfg.min_separation_px,
-        )
+        choice, self._ambiguity = track_ambiguity(self._ambiguity, candidates, sclera_und, cam.K, ellipse.a, t_s,
+                                                  self._ambiguity_params)
         raw = choice.pose
         predicted = predict_pose(history, t_s) if history else None
         jump_mm = float(np.linalg.norm(raw.center - predicted.center)) if predicted else None
