@@ -23,6 +23,8 @@ from services.common.geometry import (
     project_circle_conic,
 )
 from services.pose.core import (
+    AmbiguityParams,
+    AmbiguityState,
     Candidates,
     Choice,
     CirclePose,
@@ -37,6 +39,7 @@ from services.pose.core import (
     implied_eyeball_center,
     paper_pose,
     pose_confidence,
+    track_ambiguity,
     undistort_ellipse,
 )
 
@@ -431,3 +434,88 @@ def test_confidence_combines_fit_ambiguity_and_consistency() -> None:
     for fit in (-1.0, 2.0, float("nan")):
         assert 0.0 <= conf(fit, _choice(40.0, 0.5), 5.0, 1.0, 1.0, 2.0, 5.0) <= 1.0
     assert conf(float("nan"), _choice(40.0, 1.0), 5.0, None, None, 2.0, 5.0) == 0.0
+
+
+# --------------------------------------------------------------------------- ambiguity over time
+
+
+def sweep_through_frontal(cam: Intrinsics, frames: int, sclera_error_px: float, toward_wrong: bool,
+                          start_wrong_frames: int = 0, seed: int = 0) -> list[tuple[float, float, str]]:
+    """The eye (fixed eyeball centre) turning -30..+30 deg about y at 30 frames/s; the sclera centre is the
+    projected eyeball centre moved by ``sclera_error_px`` towards the wrong candidate's (``toward_wrong``) or in
+    a random direction, and for the first ``start_wrong_frames`` frames exactly at the wrong one's.
+    Returns (tilt deg, error deg, rule) per frame."""
+    rng = np.random.default_rng(seed)
+    eyeball = point_at_pixel(cam, cam.cx + 120.0, cam.cy - 60.0, 100.0 + DEPTH)
+    params, state = AmbiguityParams(), None
+    out = []
+    for i in range(frames):
+        yaw = -30.0 + 60.0 * i / (frames - 1)
+        los = -eyeball / np.linalg.norm(eyeball)
+        n = rotation_y(yaw) @ los
+        c = eyeball + DEPTH * n
+        e = image_of(cam, c, n)
+        cands = exact_pose(e, cam.K, R_IRIS)
+        truth_i, _ = best_match(cands, n)
+        px = [cam.project(k.center - DEPTH * k.normal)[0] for k in cands]
+        if i < start_wrong_frames:
+            sclera = px[1 - truth_i]
+        else:
+            d = px[1 - truth_i] - px[truth_i]
+            u = d / np.linalg.norm(d) if toward_wrong and np.linalg.norm(d) > 1e-9 else rng.normal(size=2)
+            sclera = px[truth_i] + sclera_error_px * u / np.linalg.norm(u)
+        ch, state = track_ambiguity(state, cands, (float(sclera[0]), float(sclera[1])), cam.K, e.a, i / 30.0, params)
+        out.append((abs(yaw), angle_between_deg(ch.pose.normal, n), ch.rule))
+    return out
+
+
+def test_tracks_hold_through_frontal_with_a_biased_sclera_box() -> None:
+    """A sclera centre off by 0.3 iris radii, always towards the wrong solution: one frame alone picks wrong
+    below ~10 deg of tilt (the test's own check), the tracked eyeball centre and the history keep it right."""
+    cam = CAM_1080
+    rows = sweep_through_frontal(cam, 300, sclera_error_px=0.3 * 80.0, toward_wrong=True)
+    assert max(err for _, err, _ in rows) < 1e-3
+    assert sweep_single_frame_errors(cam, 0.3 * 80.0) > 10  # the per-frame rule alone flips on these frames
+
+
+def sweep_single_frame_errors(cam: Intrinsics, sclera_error_px: float) -> int:
+    eyeball = point_at_pixel(cam, cam.cx + 120.0, cam.cy - 60.0, 100.0 + DEPTH)
+    wrong = 0
+    for i in range(300):
+        n = rotation_y(-30.0 + 60.0 * i / 299) @ (-eyeball / np.linalg.norm(eyeball))
+        cands = exact_pose(image_of(cam, eyeball + DEPTH * n, n), cam.K, R_IRIS)
+        truth_i, _ = best_match(cands, n)
+        px = [cam.project(k.center - DEPTH * k.normal)[0] for k in cands]
+        d = px[1 - truth_i] - px[truth_i]
+        if np.linalg.norm(d) < 1e-9:
+            continue
+        s = px[truth_i] + sclera_error_px * d / np.linalg.norm(d)
+        ch = choose_solution(cands, (float(s[0]), float(s[1])), cam.K, None)
+        wrong += angle_between_deg(ch.pose.normal, n) > 1.0
+    return wrong
+
+
+def test_a_wrong_start_is_corrected_by_a_consistent_sclera() -> None:
+    """The first 5 frames' sclera centre sits on the wrong solution's eyeball (the tracks lock onto it); from
+    then on an honest sclera (5 px noise) overturns the start within a few frames, despite the eyeball
+    centre's history, whose evidence is clipped lower."""
+    rows = sweep_through_frontal(CAM_1080, 300, sclera_error_px=5.0, toward_wrong=False, start_wrong_frames=5)
+    assert all(err > 10.0 for _, err, _ in rows[:5])
+    wrong_after = [i for i, (_, err, _) in enumerate(rows) if i >= 5 and err > 1e-3]
+    assert wrong_after and max(wrong_after) <= 12, wrong_after
+    assert {rule for _, _, rule in rows[30:]} <= {"sclera", "continuity"}
+
+
+def test_ambiguity_history_expires() -> None:
+    cam = CAM_1080
+    c, n = point_at_pixel(cam, 800.0, 300.0, 100.0), tilted_normal(35, 250)
+    e = image_of(cam, c, n)
+    cands = exact_pose(e, cam.K, R_IRIS)
+    truth_i, _ = best_match(cands, n)
+    s = cam.project(c - DEPTH * n)[0]
+    ch, state = track_ambiguity(None, cands, (float(s[0]), float(s[1])), cam.K, e.a, 0.0, AmbiguityParams())
+    assert (ch.rule, ch.index) == ("sclera", truth_i) and isinstance(state, AmbiguityState)
+    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.1, AmbiguityParams())
+    assert (ch.rule, ch.index) == ("continuity", truth_i)
+    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.6, AmbiguityParams())  # > timeout_s
+    assert (ch.rule, ch.index, ch.margin) == ("none", 0, 0.0)

@@ -117,7 +117,9 @@ def test_near_frontal_uses_continuity() -> None:
         assert pose.normal is not None
         assert angle_between_deg(np.array(pose.normal), n) < 1e-5
         rules.append(pose.ambiguity)
-    assert rules[:3] == ["sclera"] * 3 and rules[-3:] == ["continuity"] * 3
+    # at 6 deg the sclera's evidence is weighted down (the two eyeball centres are close) and the tracked
+    # eyeball centre decides
+    assert rules[:2] == ["sclera"] * 2 and rules[-4:] == ["continuity"] * 4
 
 
 def test_repeated_camera_info_keeps_the_history_a_new_one_restarts_it() -> None:

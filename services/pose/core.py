@@ -281,8 +281,10 @@ class AmbiguityParams:
     the most certainty kept; ``timeout_s``: the history is forgotten after this long without a pose.
     ``eyeball_sigma_mm`` / ``eyeball_evidence_clip``: the eyeball centre stays put (or moves smoothly with the
     camera) while the eye turns; the candidate whose implied eyeball centre is nearer the tracked one (an
-    alpha-beta filter, gains ``eyeball_alpha`` / ``eyeball_beta``, of the chosen centres) gains up to this much
-    log-odds per frame. It decides near frontal views, where a sclera box off by a few pixels points to the
+    alpha-beta filter, gains ``eyeball_alpha`` / ``eyeball_beta``, of the chosen centres, updated only while
+    the choice is surer than ``eyeball_update_log_odds`` and dead-reckoned otherwise, so that an unsure
+    stretch -- a frontal crossing -- cannot drag it after the wrong track) gains up to this much log-odds per
+    frame. It decides near frontal views, where a sclera box off by a few pixels points to the
     wrong candidate, and is clipped below ``evidence_clip`` so that a consistent sclera centre still corrects a
     wrong start."""
 
@@ -299,6 +301,7 @@ class AmbiguityParams:
     eyeball_evidence_clip: float = 1.0
     eyeball_alpha: float = 0.2
     eyeball_beta: float = 0.02
+    eyeball_update_log_odds: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -310,8 +313,8 @@ class AmbiguityState:
     eyeballs: tuple[FloatArray, FloatArray]
     log_odds: float
     chosen: int
-    eyeball: FloatArray
-    """the tracked eyeball centre (mm) and its velocity (mm/s)"""
+    eyeball: FloatArray | None
+    """the tracked eyeball centre (mm) and its velocity (mm/s); None until a choice is sure"""
     eyeball_velocity: FloatArray
 
 
@@ -323,7 +326,9 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     eyeball centre stays put as the eye turns, the mirror solution's moves away from it, so the matching holds
     through frontal views, where the normals cross). The sclera centre adds evidence to the log-odds of the
     tracks: ``(d_1^2 - d_0^2) / (2 sigma^2)`` with ``d_i`` its pixel distance to each candidate's projected
-    eyeball centre and ``sigma = sclera_sigma_frac * a_px``, clipped to ``evidence_clip``; it is used only
+    eyeball centre and ``sigma = sclera_sigma_frac * a_px``, weighted by ``min(1, (spread / 2 sigma)^2)`` (the
+    spread between the two projected eyeball centres: near frontal views a biased box would otherwise add up to
+    a flip) and clipped to ``evidence_clip``; it is used only
     where it can tell the candidates apart (as in :func:`choose_solution`). The tracked eyeball centre adds
     the same kind of evidence in mm (``eyeball_sigma_mm``, clipped to ``eyeball_evidence_clip``). With no
     history the first frame decides as :func:`choose_solution` does without a previous normal.
@@ -345,7 +350,8 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         swap = float(np.linalg.norm(eyeballs[0] - b) + np.linalg.norm(eyeballs[1] - a))
         prior = state.log_odds if same <= swap else -state.log_odds
         followed = state.chosen if same <= swap else 1 - state.chosen
-        predicted = state.eyeball + state.eyeball_velocity * dt
+        if state.eyeball is not None:
+            predicted = state.eyeball + state.eyeball_velocity * dt
     still = 0.0  # evidence from the eyeball centre staying where it was
     if predicted is not None:
         e0, e1 = (float(np.sum((e - predicted) ** 2)) for e in eyeballs)
@@ -354,11 +360,16 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     evidence = 0.0
     if sclera_center_px is not None and separation >= p.frontal_deg:
         projected = [_project(e, K) for e in eyeballs]
-        if float(np.linalg.norm(projected[0] - projected[1])) >= p.min_separation_px:
+        spread = float(np.linalg.norm(projected[0] - projected[1]))
+        if spread >= p.min_separation_px:
             s = np.asarray(sclera_center_px, dtype=np.float64)
             d0, d1 = (float(np.linalg.norm(q - s)) for q in projected)
             sigma = max(p.sclera_sigma_frac * a_px, 1.0)
-            evidence = float(np.clip((d1 * d1 - d0 * d0) / (2.0 * sigma * sigma), -p.evidence_clip, p.evidence_clip))
+            # a sclera box's error persists from frame to frame, so it must not add up where it is as large as
+            # the candidates' separation: weight by how well the separation clears two sigmas
+            weight = min(1.0, (spread / (2.0 * sigma)) ** 2)
+            evidence = float(np.clip(weight * (d1 * d1 - d0 * d0) / (2.0 * sigma * sigma), -p.evidence_clip,
+                                     p.evidence_clip))
     new = evidence + still
     log_odds = float(np.clip((p.memory * prior if new else prior) + new, -p.max_log_odds, p.max_log_odds))
     undecided = followed if followed is not None else 0
@@ -371,9 +382,11 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         rule = "none"
     choice = Choice(candidates[index], index, rule, math.tanh(abs(log_odds) / 2.0), separation)
     chosen = eyeballs[index]
+    sure = abs(log_odds) >= p.eyeball_update_log_odds
+    eyeball, velocity = predicted, np.zeros(3) if state is None else state.eyeball_velocity
     if predicted is None or state is None:
-        eyeball, velocity = chosen, np.zeros(3)
-    else:
+        eyeball, velocity = (chosen, np.zeros(3)) if sure else (None, np.zeros(3))
+    elif sure:
         residual = chosen - predicted
         eyeball = predicted + p.eyeball_alpha * residual
         velocity = state.eyeball_velocity + (p.eyeball_beta / dt) * residual
