@@ -261,6 +261,18 @@ def test_highlight_on_the_iris() -> None:
     assert np.all(err <= 0.15), err.round(3)
 
 
+def test_warm_light_with_a_highlight_beside_the_limbus() -> None:
+    """yaw40_960 around frame 85 of 300: warm white balance makes the sclera cream, and a saturated corneal
+    highlight sits just outside the limbus. Balancing the whiteness on the highlight (white whatever the light)
+    made the whole sclera look coloured and every edge lost its weight; it is balanced on unclipped samples."""
+    scene = get_scene("yaw40_960")
+    for i in (80, 85, 90):
+        img, truth = scene.render(i, 300)
+        assert truth.iris_box is not None
+        r = fit(shoot(img, truth, truth.iris_box))
+        assert r.found and centre_error(r.ellipse, truth) < 0.5, (i, r)
+
+
 def test_blur_and_noise() -> None:
     """640x360 with a 2.5 px blur and heavy read noise."""
     scene = with_appearance(get_scene("paper360"), blur_sigma_px=2.5, noise_sigma=6.0)

@@ -446,7 +446,7 @@ def _outer_whiteness(bgr: Image, ex: FloatArray, ey: FloatArray, nx: FloatArray,
                      cfg: FitConfig) -> FloatArray:
     """Weights in [0, 1] from how white the image is just outside each edge point (patch px).
 
-    Whiteness is the min/max ratio of the colour channels, after balancing them on the brightest
+    Whiteness is the min/max ratio of the colour channels, after balancing them on the brightest unclipped
     outside samples (most likely sclera), so neither a shadow nor a colour cast changes it."""
     outs = (cfg.contrast_span_px + 1.0, cfg.contrast_span_px + 3.0)
     xs = np.concatenate([ex + nx * o for o in outs]).astype(np.float32)[:, None]
@@ -456,7 +456,13 @@ def _outer_whiteness(bgr: Image, ex: FloatArray, ey: FloatArray, nx: FloatArray,
     if len(col) == 0:
         return np.empty(0)
     lo = col.min(axis=1)
-    col = col / np.maximum(col[lo >= 0.8 * lo.max()].mean(axis=0), 1.0)
+    # the white reference: the brightest samples (most likely sclera) that are not clipped (a specular
+    # highlight is white whatever the light's colour: balancing on it made a sclera under warm light look
+    # coloured)
+    unclipped = col.max(axis=1) < 250.0
+    ref = lo[unclipped].max() if unclipped.any() else lo.max()
+    bright = (unclipped | ~unclipped.any()) & (lo >= 0.8 * ref)
+    col = col / np.maximum(col[bright].mean(axis=0), 1.0)
     white = col.min(axis=1) / np.maximum(col.max(axis=1), 1e-6)
     w0, w1 = cfg.whiteness_range
     return np.clip((white - w0) / (w1 - w0), 0.0, 1.0)
