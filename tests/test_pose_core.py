@@ -440,13 +440,15 @@ def test_confidence_combines_fit_ambiguity_and_consistency() -> None:
 
 
 def sweep_through_frontal(cam: Intrinsics, frames: int, sclera_error_px: float, toward_wrong: bool,
-                          start_wrong_frames: int = 0, seed: int = 0) -> list[tuple[float, float, str]]:
+                          start_wrong_frames: int = 0, seed: int = 0, distance_mm: float = 100.0,
+                          ellipse_noise_px: float = 0.0) -> list[tuple[float, float, str]]:
     """The eye (fixed eyeball centre) turning -30..+30 deg about y at 30 frames/s; the sclera centre is the
     projected eyeball centre moved by ``sclera_error_px`` towards the wrong candidate's (``toward_wrong``) or in
     a random direction, and for the first ``start_wrong_frames`` frames exactly at the wrong one's.
     Returns (tilt deg, error deg, rule) per frame."""
     rng = np.random.default_rng(seed)
-    eyeball = point_at_pixel(cam, cam.cx + 120.0, cam.cy - 60.0, 100.0 + DEPTH)
+    eyeball = point_at_pixel(cam, cam.cx + 120.0 * cam.width / 1920, cam.cy - 60.0 * cam.width / 1920,
+                             distance_mm + DEPTH)
     params, state = AmbiguityParams(), None
     out = []
     for i in range(frames):
@@ -454,7 +456,7 @@ def sweep_through_frontal(cam: Intrinsics, frames: int, sclera_error_px: float, 
         los = -eyeball / np.linalg.norm(eyeball)
         n = rotation_y(yaw) @ los
         c = eyeball + DEPTH * n
-        e = image_of(cam, c, n)
+        e = perturbed(image_of(cam, c, n), rng, ellipse_noise_px) if ellipse_noise_px else image_of(cam, c, n)
         cands = exact_pose(e, cam.K, R_IRIS)
         truth_i, _ = best_match(cands, n)
         px = [cam.project(k.center - DEPTH * k.normal)[0] for k in cands]
@@ -519,3 +521,17 @@ def test_ambiguity_history_expires() -> None:
     assert (ch.rule, ch.index) == ("continuity", truth_i)
     ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.6, AmbiguityParams())  # > timeout_s
     assert (ch.rule, ch.index, ch.margin) == ("none", 0, 0.0)
+
+
+@pytest.mark.parametrize("frames", [24, 40])
+def test_fast_frontal_crossing_keeps_the_true_track(frames: int) -> None:
+    """The paper360 geometry (iris 50 mm away, 640x360), -30..+30 deg in 24 or 40 frames (75 or 45 deg/s at
+    30 Hz), 0.05 px of noise on the ellipse: the two tracks' eyeball centres meet in the frontal view, where the
+    noise makes them jitter by about their separation, and the mirror's then moves away 1 mm a frame. Matching
+    them at their own rates, fading what the log-odds knew while they are too close, and keeping the tracked
+    eyeball centre still meanwhile, keeps the true one (the last positions alone swapped them after the
+    crossing on most of these sweeps)."""
+    for seed in range(10):
+        rows = sweep_through_frontal(CAM_360, frames, sclera_error_px=2.0, toward_wrong=False, seed=seed,
+                                     distance_mm=50.0, ellipse_noise_px=0.05)
+        assert max(err for _, err, _ in rows) < 5.0, (seed, [round(err, 1) for _, err, _ in rows])

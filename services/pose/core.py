@@ -282,8 +282,9 @@ class AmbiguityParams:
     ``eyeball_sigma_mm`` / ``eyeball_evidence_clip``: the eyeball centre stays put (or moves smoothly with the
     camera) while the eye turns; the candidate whose implied eyeball centre is nearer the tracked one (an
     alpha-beta filter, gains ``eyeball_alpha`` / ``eyeball_beta``, of the chosen centres, updated only while
-    the choice is surer than ``eyeball_update_log_odds`` and dead-reckoned otherwise, so that an unsure
-    stretch -- a frontal crossing -- cannot drag it after the wrong track) gains up to this much log-odds per
+    the choice is surer than ``eyeball_update_log_odds`` and the two candidates' centres are more than two
+    ``eyeball_sigma_mm`` apart, dead-reckoned otherwise, so that an unsure stretch -- a frontal crossing --
+    cannot drag it after the wrong track) gains up to this much log-odds per
     frame. It decides near frontal views, where a sclera box off by a few pixels points to the
     wrong candidate, and is clipped below ``evidence_clip`` so that a consistent sclera centre still corrects a
     wrong start."""
@@ -313,6 +314,9 @@ class AmbiguityState:
     eyeballs: tuple[FloatArray, FloatArray]
     log_odds: float
     chosen: int
+    rates: tuple[FloatArray, FloatArray]
+    """how fast each track's eyeball centre moves (mm/s): through a frontal view the two tracks meet, and the
+    mirror solution's keeps moving while the true one's stays put"""
     eyeball: FloatArray | None
     """the tracked eyeball centre (mm) and its velocity (mm/s); None until a choice is sure"""
     eyeball_velocity: FloatArray
@@ -322,15 +326,17 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
                     K: FloatArray, a_px: float, t_s: float, p: AmbiguityParams) -> tuple[Choice, AmbiguityState]:
     """Resolve the two-fold ambiguity over time: a sequential test between the two solution tracks.
 
-    Each frame's candidates are matched to the two tracks by their implied eyeball centres (the true
-    eyeball centre stays put as the eye turns, the mirror solution's moves away from it, so the matching holds
-    through frontal views, where the normals cross). The sclera centre adds evidence to the log-odds of the
-    tracks: ``(d_1^2 - d_0^2) / (2 sigma^2)`` with ``d_i`` its pixel distance to each candidate's projected
-    eyeball centre and ``sigma = sclera_sigma_frac * a_px``, weighted by ``min(1, (spread / 2 sigma)^2)`` (the
-    spread between the two projected eyeball centres: near frontal views a biased box would otherwise add up to
-    a flip) and clipped to ``evidence_clip``; it is used only
-    where it can tell the candidates apart (as in :func:`choose_solution`). The tracked eyeball centre adds
-    the same kind of evidence in mm (``eyeball_sigma_mm``, clipped to ``eyeball_evidence_clip``). With no
+    Each frame's candidates are matched to the two tracks by their implied eyeball centres, each predicted at
+    its track's rate: the two tracks meet in a frontal view, after which the true eyeball centre stays put and
+    the mirror solution's keeps moving. Where the matching is unclear (the centres within about two
+    ``eyeball_sigma_mm``) the carried log-odds fade in proportion, and the tracked eyeball centre decides.
+    The sclera centre adds evidence to the log-odds of the tracks: ``(d_1^2 - d_0^2) / (2 sigma^2)`` with
+    ``d_i`` its pixel distance to each candidate's projected eyeball centre and ``sigma = sclera_sigma_frac *
+    a_px``, weighted by ``min(1, (spread / 2 sigma)^2)`` (the spread between the two projected eyeball centres:
+    near frontal views a biased box would otherwise add up to a flip) and clipped to ``evidence_clip``; it is
+    used only where it can tell the candidates apart (as in :func:`choose_solution`). The tracked eyeball
+    centre adds the same kind of evidence in mm (``eyeball_sigma_mm``, clipped to ``eyeball_evidence_clip``).
+    With no
     history the first frame decides as :func:`choose_solution` does without a previous normal.
 
     ``Choice.rule`` is "sclera" when this frame's sclera agrees with the decision and outweighs the eyeball
@@ -344,12 +350,19 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     prior, followed = 0.0, None  # followed: the candidate on the track taken last time
     predicted: FloatArray | None = None
     dt = 0.0 if state is None else t_s - state.t_s
+    rates = (np.zeros(3), np.zeros(3))
     if state is not None and 0.0 < dt <= p.timeout_s:
-        a, b = state.eyeballs
+        a, b = (e + r * dt for e, r in zip(state.eyeballs, state.rates, strict=True))  # constant-rate prediction
         same = float(np.linalg.norm(eyeballs[0] - a) + np.linalg.norm(eyeballs[1] - b))
         swap = float(np.linalg.norm(eyeballs[0] - b) + np.linalg.norm(eyeballs[1] - a))
-        prior = state.log_odds if same <= swap else -state.log_odds
+        # near a frontal view the two tracks are too close to tell apart: what the log-odds knew about which is
+        # which fades with how clearly this frame's matching is decided
+        trust = min(1.0, abs(same - swap) / (2.0 * p.eyeball_sigma_mm))
+        prior = trust * (state.log_odds if same <= swap else -state.log_odds)
         followed = state.chosen if same <= swap else 1 - state.chosen
+        before = state.eyeballs if same <= swap else state.eyeballs[::-1]
+        rates = tuple(0.5 * r + 0.5 * (e - b0) / dt for e, b0, r in  # type: ignore[assignment]
+                      zip(eyeballs, before, state.rates if same <= swap else state.rates[::-1], strict=True))
         if state.eyeball is not None:
             predicted = state.eyeball + state.eyeball_velocity * dt
     still = 0.0  # evidence from the eyeball centre staying where it was
@@ -382,7 +395,8 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         rule = "none"
     choice = Choice(candidates[index], index, rule, math.tanh(abs(log_odds) / 2.0), separation)
     chosen = eyeballs[index]
-    sure = abs(log_odds) >= p.eyeball_update_log_odds
+    apart = float(np.linalg.norm(eyeballs[0] - eyeballs[1])) >= 2.0 * p.eyeball_sigma_mm
+    sure = abs(log_odds) >= p.eyeball_update_log_odds and apart
     eyeball, velocity = predicted, np.zeros(3) if state is None else state.eyeball_velocity
     if predicted is None or state is None:
         eyeball, velocity = (chosen, np.zeros(3)) if sure else (None, np.zeros(3))
@@ -390,7 +404,8 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         residual = chosen - predicted
         eyeball = predicted + p.eyeball_alpha * residual
         velocity = state.eyeball_velocity + (p.eyeball_beta / dt) * residual
-    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, eyeball, velocity)
+    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, (rates[0], rates[1]), eyeball,
+                                  velocity)
 
 
 def _project(p: FloatArray, K: FloatArray) -> FloatArray:
