@@ -336,8 +336,7 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     near frontal views a biased box would otherwise add up to a flip) and clipped to ``evidence_clip``; it is
     used only where it can tell the candidates apart (as in :func:`choose_solution`). The tracked eyeball
     centre adds the same kind of evidence in mm (``eyeball_sigma_mm``, clipped to ``eyeball_evidence_clip``).
-    With no
-    history the first frame decides as :func:`choose_solution` does without a previous normal.
+    With no history the first frame decides as :func:`choose_solution` does without a previous normal.
 
     ``Choice.rule`` is "sclera" when this frame's sclera agrees with the decision and outweighs the eyeball
     centre's evidence, "continuity" when the track's history carries it, "none" when nothing decides
