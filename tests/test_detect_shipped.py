@@ -40,12 +40,14 @@ def test_shipped_model_file_metadata_and_report(detector: Detector) -> None:
 
 def test_shipped_model_on_held_out_synthetic_frames(detector: Detector) -> None:
     m = run_eval(detector, held_out(40, synth_sample, 320))
-    # measured on the 1000-frame held-out set: iris found 0.61, crop holds iris 0.60, AP50 0.62, median centre
-    # error 6 % of the iris (the set is hard: a fifth of its irises are under 10 px after the letterbox)
-    assert m.iris_found >= 0.45
-    assert m.center_error_rel["median"] <= 0.12
-    assert m.crop_holds_iris >= 0.4
-    assert m.map50 >= 0.4
+    # measured on the 1000-frame held-out set: iris found 0.79, crop holds iris 0.77, AP50 0.81, AP50-95 0.60,
+    # median centre error 3.2 % of the iris; on these 40: 0.71, 0.63, 0.77, 0.58, 1.8 % (the set is hard: a
+    # fifth of its irises are under 10 px after the letterbox)
+    assert m.iris_found >= 0.6
+    assert m.center_error_rel["median"] <= 0.06
+    assert m.crop_holds_iris >= 0.55
+    assert m.map50 >= 0.65
+    assert m.map50_95 >= 0.45
 
 
 def test_shipped_model_through_the_node_on_a_1080p_scene(detector: Detector) -> None:
@@ -70,7 +72,7 @@ def test_shipped_model_through_the_node_on_a_1080p_scene(detector: Detector) -> 
 def test_shipped_model_on_the_real_photos(detector: Detector, tmp_path: Path) -> None:
     real = check_real(detector, REAL, tmp_path / "sheet.png")
     assert real["images"] == 36
-    assert isinstance(real["plausible"], int) and real["plausible"] >= 20  # 23 of 36 when measured
+    assert isinstance(real["plausible"], int) and real["plausible"] >= 23  # 25 of 36 when measured
     sheet = cv2.imread(str(tmp_path / "sheet.png"))
     assert sheet is not None and sheet.shape[1] == 6 * 244
     assert np.count_nonzero(sheet) > 0
