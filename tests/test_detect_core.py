@@ -172,3 +172,22 @@ def test_crop_grows_iris_box_within_sclera_and_image() -> None:
     assert eye_region_crop((150, 150), iris, None, 0.5) == (80, 80, 150, 150)
     assert eye_region_crop((640, 480), None, sclera, 0.5) == (60, 110, 220, 130)
     assert eye_region_crop((640, 480), None, None, 0.5) is None
+
+
+def test_zoom_window_only_for_a_small_or_missing_iris() -> None:
+    from services.detect.core import zoom_window
+
+    frame, inp = (1920, 1080), (320, 320)  # letterbox scale 1/6
+    eye = Detection(1, 0.8, 780.0, 530.0, 930.0, 666.0)  # 150 px wide
+    small = Detection(0, 0.3, 820.0, 560.0, 886.0, 630.0)  # 66 px: 11 px in the input
+    big = Detection(0, 0.9, 700.0, 400.0, 900.0, 600.0)  # 200 px: 33 px in the input
+    win = zoom_window(frame, inp, small, eye, 20.0, 1.8)
+    assert win == (720, 463, 990, 733)  # 1.8 x 150 = 270 px square about the eye box's centre (855, 598)
+    assert zoom_window(frame, inp, None, eye, 20.0, 1.8) == win  # eye without an iris
+    assert zoom_window(frame, inp, big, eye, 20.0, 1.8) is None  # the iris is big enough
+    assert zoom_window(frame, inp, small, None, 20.0, 1.8) is None  # no eye box to zoom on
+    huge_eye = Detection(1, 0.8, 100.0, 100.0, 1000.0, 900.0)
+    assert zoom_window(frame, inp, None, huge_eye, 20.0, 1.8) is None  # would not magnify 1.5 x
+    corner = Detection(1, 0.8, 0.0, 0.0, 100.0, 80.0)
+    x0, y0, x1, y1 = zoom_window(frame, inp, None, corner, 20.0, 1.8) or (0, 0, 0, 0)
+    assert (x0, y0) == (0, 0) and x1 == 140 and y1 == 130  # clipped to the frame

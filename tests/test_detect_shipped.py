@@ -76,3 +76,28 @@ def test_shipped_model_on_the_real_photos(detector: Detector, tmp_path: Path) ->
     sheet = cv2.imread(str(tmp_path / "sheet.png"))
     assert sheet is not None and sheet.shape[1] == 6 * 244
     assert np.count_nonzero(sheet) > 0
+
+
+def test_small_far_eye_is_found_by_zooming_in(detector: Detector) -> None:
+    """far1080: a 64 px iris in a 1920x1080 frame is 11 px after the letterbox, and the full-frame pass boxes only
+    the eye; the second pass on a window around the eye finds the iris (measured: 20 of 20 frames, centre
+    within 2 px). Without the zoom the iris box is missing or too loose for the fit."""
+    from irisnav.synth.scenes import get_scene
+
+    img, truth = get_scene("far1080").render(100)
+    assert truth.iris_box is not None
+    msg = RawImage(header=Header(seq=1, stamp_ns=0), width=img.shape[1], height=img.shape[0], encoding="bgr8",
+                   step=img.shape[1] * 3, data=memoryview(img.tobytes()))
+    node = DetectNode(DetectConfig(), detector)
+    (_, regions), = node.handle("image", msg, 0)
+    assert isinstance(regions, Regions) and node.counters["zoom.found"] == 1
+    iris = next(b for b in regions.boxes if b.label == "iris")
+    tx0, ty0, tx1, ty1 = truth.iris_box
+    w = tx1 - tx0
+    assert abs((iris.x0 + iris.x1) / 2 - (tx0 + tx1) / 2) < 0.1 * w
+    assert abs((iris.x1 - iris.x0) - w) < 0.2 * w
+    off = DetectNode(DetectConfig(zoom=False), detector)
+    (_, plain), = off.handle("image", msg, 0)
+    assert isinstance(plain, Regions) and "zoom.found" not in off.counters
+    loose = [b for b in plain.boxes if b.label == "iris" and abs((b.x1 - b.x0) - w) < 0.2 * w]
+    assert not loose  # the full-frame pass alone does not box this iris

@@ -21,6 +21,10 @@ class DetectConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     crop_margin: float = 0.35
     keep_all: bool = False
     default_imgsz: int = 640
+    zoom: bool = True
+    """detect again, closer, around an eye whose iris is missing or small (see core.zoom_window)"""
+    zoom_min_iris_px: float = 20.0
+    zoom_window: float = 1.8
 
     def model_path(self) -> Path:
         return Path(self.model).expanduser() if self.model else SHIPPED_MODEL
@@ -39,5 +43,9 @@ class DetectConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             raise bad("max_detections", "must be >= 1")
         if not (math.isfinite(self.crop_margin) and 0.0 <= self.crop_margin <= 5.0):
             raise bad("crop_margin", "must lie in [0, 5] (a fraction of the iris box size)")
+        if not (math.isfinite(self.zoom_min_iris_px) and self.zoom_min_iris_px > 0):
+            raise bad("zoom_min_iris_px", "must be a positive number (input pixels)")
+        if not (math.isfinite(self.zoom_window) and 1.0 <= self.zoom_window <= 4.0):
+            raise bad("zoom_window", "must lie in [1, 4] (times the eye box's longer side)")
         if self.default_imgsz < 32 or self.default_imgsz % 32:
             raise bad("default_imgsz", "must be a multiple of 32, >= 32")

@@ -360,6 +360,33 @@ def choose_eye(dets: Sequence[Detection], iris_id: int, sclera_id: int) -> tuple
     return (best, None) if best.class_id == iris_id else (None, best)
 
 
+def zoom_window(frame_size: tuple[int, int], input_size: tuple[int, int], iris: Detection | None,
+                sclera: Detection | None, min_iris_input_px: float, window: float) -> tuple[int, int, int, int] | None:
+    """Where to look again, closer: a square ``window`` x the eye box's longer side around the eye box's centre
+    (x0, y0, x1, y1, integer, end-exclusive, inside the ``frame_size`` = (w, h) frame), when the eye was found
+    but its iris was not, or is under ``min_iris_input_px`` across in the letterboxed ``input_size`` = (h, w)
+    (a 60 px iris in a 1080p frame is 10 px there, too small for the model); None when that would not magnify
+    the eye at least 1.5 times."""
+    if sclera is None:
+        return None
+    w, h = frame_size
+    scale = min(input_size[0] / h, input_size[1] / w)
+    if iris is not None and max(iris.size) * scale >= min_iris_input_px:
+        return None
+    side = window * max(sclera.size)
+    if side * 1.5 > max(w, h) or side < 8:
+        return None
+    cx, cy = sclera.center
+    x0, y0 = max(0, int(math.floor(cx - side / 2))), max(0, int(math.floor(cy - side / 2)))
+    x1, y1 = min(w, int(math.ceil(cx + side / 2))), min(h, int(math.ceil(cy + side / 2)))
+    return (x0, y0, x1, y1) if x1 - x0 >= 8 and y1 - y0 >= 8 else None
+
+
+def shifted(dets: Sequence[Detection], dx: float, dy: float) -> list[Detection]:
+    """Detections of a sub-image moved into the frame (the sub-image's top-left pixel at (dx, dy))."""
+    return [Detection(d.class_id, d.score, d.x0 + dx, d.y0 + dy, d.x1 + dx, d.y1 + dy) for d in dets]
+
+
 def eye_region_crop(frame_size: tuple[int, int], iris: Detection | None, sclera: Detection | None,
                     margin: float) -> tuple[int, int, int, int] | None:
     """The rectangle (x0, y0, x1, y1), integer, end-exclusive, that fit receives.

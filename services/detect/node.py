@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from schemas import Box, CameraCalibration, CompressedImage, Crop, Message, RawImage, Regions
 from services.detect.config import DetectConfig
-from services.detect.core import Detection, Detector, choose_eye, eye_region_crop
+from services.detect.core import Detection, Detector, choose_eye, eye_region_crop, shifted, zoom_window
 
 log = logging.getLogger("irisnav.detect")
 
@@ -102,7 +102,7 @@ class DetectNode:
         except BadFrame as exc:
             return self._reject(exc.reason, str(exc))
         try:
-            dets = self.detector.detect(img)
+            dets = self._zoomed(img, self.detector.detect(img))
         except Exception as exc:  # a model failure must not take the stage down; counted and logged
             return self._reject("inference", f"frame seq {msg.header.seq}: detector failed: {exc}")
         regions = self._regions(msg, img, dets)
@@ -110,6 +110,27 @@ class DetectNode:
         found = any(b.class_id == self.detector.iris_id for b in regions.boxes)
         self.counters["found.iris" if found else "found.none"] += 1
         return [("regions", regions)]
+
+    def _zoomed(self, img: NDArray[np.uint8], dets: list[Detection]) -> list[Detection]:
+        """With a small eye (or one whose iris was missed), detect again in a window around it; its boxes
+        replace the eye's if they include an iris."""
+        cfg, d = self.config, self.detector
+        imgsz = getattr(d, "imgsz", None)  # the model's (h, w) input; a detector without one is not zoomed
+        if not cfg.zoom or imgsz is None:
+            return dets
+        iris, sclera = choose_eye(dets, d.iris_id, d.sclera_id)
+        h, w = img.shape[:2]
+        win = zoom_window((w, h), imgsz, iris, sclera, cfg.zoom_min_iris_px, cfg.zoom_window)
+        if win is None:
+            return dets
+        x0, y0, x1, y1 = win
+        near = shifted(d.detect(np.ascontiguousarray(img[y0:y1, x0:x1])), x0, y0)
+        z_iris, z_sclera = choose_eye(near, d.iris_id, d.sclera_id)
+        if z_iris is None:
+            self.counters["zoom.no_iris"] += 1
+            return dets
+        self.counters["zoom.found"] += 1
+        return [x for x in (z_iris, z_sclera) if x is not None] + [x for x in dets if x not in (iris, sclera)]
 
     def _check_size(self, msg: RawImage | CompressedImage, img: NDArray[np.uint8]) -> None:
         size = (img.shape[1], img.shape[0])

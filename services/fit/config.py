@@ -73,7 +73,7 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     min_inliers: int = 16
     min_inlier_fraction: float = 0.2
     """least (whiteness-weighted) inlier support as a fraction of the rays"""
-    min_size_ratio: float = 0.55
+    min_size_ratio: float = 0.75
     max_size_ratio: float = 1.5
     """the major semi-axis must lie in [min_size_ratio, max_size_ratio] x the expected radius
     (more than 1 when lids hide part of the iris from the box; well under 1 when the detector's box

@@ -2,7 +2,7 @@
 
 Reproduce the shipped model (services/detect/models/irisnav_yolo.onnx and .json)::
 
-    irisnav train-detector --real ../shared/data/real-eyes --overlay .cache/real_overlay.png
+    irisnav train-detector --minutes 90 --real ../shared/data/real-eyes --overlay .cache/real_overlay.png
 
 ``--eval-only`` evaluates an existing model (``--model``, default the one under ``--out``) on the
 held-out synthetic set and, with ``--real DIR``, on real photos (counts and an overlay contact sheet).
