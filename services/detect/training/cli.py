@@ -43,7 +43,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=SHIPPED_MODEL.parent, help="folder for irisnav_yolo.onnx and .json")
     p.add_argument("--name", default=SHIPPED_MODEL.stem, help="model file name without extension")
     p.add_argument("--cache", type=Path, default=REPO / ".cache" / "detect", help="folder for the rendered set")
-    p.add_argument("--minutes", type=float, default=30.0, help="wall-clock training budget")
+    p.add_argument("--minutes", type=float, default=90.0, help="wall-clock training budget")
     p.add_argument("--steps", type=int, default=100_000, help="step budget (whichever budget ends first)")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--imgsz", type=int, default=320, help="square input size, a multiple of 32")
