@@ -199,9 +199,9 @@ def test_eyelids_cover_the_limbus() -> None:
     results = [fit(s) for s in frames]
     err = errors(results, frames)
     assert all(r.found for r in results)
-    # min_size_ratio 0.55 (for the shipped detector's loose boxes) lets one of these 16 lid-covered
-    # frames lock onto a smaller contour; 0.8 rejected it but lost 40 % of paper1080's frames
-    assert np.sum(err >= 15.0) <= 1, err.round(2)
+    # min_size_ratio 0.7 turns down the smaller contours lid margins make (0.55, needed by the first, looser
+    # detector, let one of these 16 frames lock onto one at 35 px)
+    assert np.all(err < 15.0), err.round(2)
     assert np.median(err) <= 2.5, err.round(2)
     frontal = [e for e, s in zip(err, frames, strict=True) if s.truth.iris_visible_fraction >= 0.74]
     assert frontal and np.median(frontal) <= 0.5, err.round(2)

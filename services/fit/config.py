@@ -73,11 +73,11 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     min_inliers: int = 16
     min_inlier_fraction: float = 0.2
     """least (whiteness-weighted) inlier support as a fraction of the rays"""
-    min_size_ratio: float = 0.75
+    min_size_ratio: float = 0.7
     max_size_ratio: float = 1.5
     """the major semi-axis must lie in [min_size_ratio, max_size_ratio] x the expected radius
-    (more than 1 when lids hide part of the iris from the box; well under 1 when the detector's box
-    is loose: the shipped detector's iris boxes are up to ~1.6x the iris)"""
+    (more than 1 when lids hide part of the iris from the box; under 1 when the detector's box is loose, as
+    under a strong shadow: 0.7 keeps those and turns down the smaller contours that lid margins make)"""
     min_axis_ratio: float = 0.4
     """least minor/major semi-axis ratio (0.4: a 66 deg gaze)"""
 
