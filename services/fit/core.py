@@ -459,9 +459,10 @@ def _outer_whiteness(bgr: Image, ex: FloatArray, ey: FloatArray, nx: FloatArray,
     # the white reference: the brightest samples (most likely sclera) that are not clipped (a specular
     # highlight is white whatever the light's colour: balancing on it made a sclera under warm light look
     # coloured)
-    unclipped = col.max(axis=1) < 250.0
-    ref = lo[unclipped].max() if unclipped.any() else lo.max()
-    bright = (unclipped | ~unclipped.any()) & (lo >= 0.8 * ref)
+    pool = col.max(axis=1) < 250.0
+    if not pool.any():
+        pool[:] = True
+    bright = pool & (lo >= 0.8 * lo[pool].max())
     col = col / np.maximum(col[bright].mean(axis=0), 1.0)
     white = col.min(axis=1) / np.maximum(col.max(axis=1), 1e-6)
     w0, w1 = cfg.whiteness_range

@@ -19,7 +19,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       ``sqrt(R^2 - r^2)`` behind the iris centre.
     - ``frontal_deg`` / ``min_separation_px``: below these (angle between the two candidate normals,
       pixel distance between their projected eyeball centres) the sclera cannot tell the candidates
-      apart and continuity with the previous normal decides.
+      apart and the solution tracks' history and the tracked eyeball centre decide.
     - ``continuity_timeout_s``: the solution tracks and the filter are forgotten after this long without a pose.
     - ``sclera_sigma_frac`` / ``ambiguity_evidence_clip`` / ``ambiguity_memory``: the sequential test between
       the two solution tracks (see ``core.track_ambiguity``): the sclera centre's uncertainty as a fraction of

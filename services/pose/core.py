@@ -23,6 +23,7 @@ Two pose methods:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -250,18 +251,31 @@ def choose_solution(
     take the candidate closest to ``previous_normal`` ("continuity"), else the first ("none").
     """
     separation = angle_between_deg(candidates[0].normal, candidates[1].normal)
-    if sclera_center_px is not None and separation >= frontal_deg:
-        projected = [_project(implied_eyeball_center(c.center, c.normal, eyeball_radius_mm, iris_radius_mm), K)
-                     for c in candidates]
-        spread = float(np.linalg.norm(projected[0] - projected[1]))
-        if spread >= min_separation_px:
-            s = np.asarray(sclera_center_px, dtype=np.float64)
-            dists = [float(np.linalg.norm(p - s)) for p in projected]
-            return _decide(candidates, dists, spread, "sclera", separation)
+    eyeballs = [implied_eyeball_center(c.center, c.normal, eyeball_radius_mm, iris_radius_mm) for c in candidates]
+    seen = _sclera_distances(eyeballs, separation, sclera_center_px, K, frontal_deg, min_separation_px)
+    if seen is not None:
+        d0, d1, spread = seen
+        return _decide(candidates, [d0, d1], spread, "sclera", separation)
     if previous_normal is not None:
         angles = [angle_between_deg(c.normal, previous_normal) for c in candidates]
         return _decide(candidates, angles, separation, "continuity", separation)
     return Choice(candidates[0], 0, "none", 0.0, separation)
+
+
+def _sclera_distances(eyeballs: Sequence[FloatArray], separation_deg: float,
+                      sclera_center_px: tuple[float, float] | None, K: FloatArray, frontal_deg: float,
+                      min_separation_px: float) -> tuple[float, float, float] | None:
+    """Pixel distances from the sclera centre to the two candidates' projected eyeball centres, and the spread
+    between those; None where the sclera cannot tell the candidates apart (no sclera centre, normals within
+    ``frontal_deg``, projected centres within ``min_separation_px``)."""
+    if sclera_center_px is None or separation_deg < frontal_deg:
+        return None
+    p0, p1 = (_project(e, K) for e in eyeballs)
+    spread = float(np.linalg.norm(p0 - p1))
+    if spread < min_separation_px:
+        return None
+    s = np.asarray(sclera_center_px, dtype=np.float64)
+    return float(np.linalg.norm(p0 - s)), float(np.linalg.norm(p1 - s)), spread
 
 
 def _decide(candidates: Candidates, costs: list[float], spread: float, rule: Rule, separation: float) -> Choice:
@@ -348,20 +362,21 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     separation = angle_between_deg(candidates[0].normal, candidates[1].normal)
     prior, followed = 0.0, None  # followed: the candidate on the track taken last time
     predicted: FloatArray | None = None
-    dt = 0.0 if state is None else t_s - state.t_s
     rates = (np.zeros(3), np.zeros(3))
+    dt = 0.0 if state is None else t_s - state.t_s
     if state is not None and 0.0 < dt <= p.timeout_s:
         a, b = (e + r * dt for e, r in zip(state.eyeballs, state.rates, strict=True))  # constant-rate prediction
         same = float(np.linalg.norm(eyeballs[0] - a) + np.linalg.norm(eyeballs[1] - b))
         swap = float(np.linalg.norm(eyeballs[0] - b) + np.linalg.norm(eyeballs[1] - a))
+        order = (0, 1) if same <= swap else (1, 0)  # the state's track that each candidate continues
         # near a frontal view the two tracks are too close to tell apart: what the log-odds knew about which is
         # which fades with how clearly this frame's matching is decided
         trust = min(1.0, abs(same - swap) / (2.0 * p.eyeball_sigma_mm))
-        prior = trust * (state.log_odds if same <= swap else -state.log_odds)
-        followed = state.chosen if same <= swap else 1 - state.chosen
-        before = state.eyeballs if same <= swap else state.eyeballs[::-1]
-        rates = tuple(0.5 * r + 0.5 * (e - b0) / dt for e, b0, r in  # type: ignore[assignment]
-                      zip(eyeballs, before, state.rates if same <= swap else state.rates[::-1], strict=True))
+        prior = trust * (state.log_odds if order[0] == 0 else -state.log_odds)
+        followed = order.index(state.chosen)
+        r0, r1 = (0.5 * state.rates[k] + 0.5 * (e - state.eyeballs[k]) / dt
+                  for e, k in zip(eyeballs, order, strict=True))
+        rates = (r0, r1)
         if state.eyeball is not None:
             predicted = state.eyeball + state.eyeball_velocity * dt
     still = 0.0  # evidence from the eyeball centre staying where it was
@@ -370,18 +385,15 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         still = float(np.clip((e1 - e0) / (2.0 * p.eyeball_sigma_mm**2), -p.eyeball_evidence_clip,
                               p.eyeball_evidence_clip))
     evidence = 0.0
-    if sclera_center_px is not None and separation >= p.frontal_deg:
-        projected = [_project(e, K) for e in eyeballs]
-        spread = float(np.linalg.norm(projected[0] - projected[1]))
-        if spread >= p.min_separation_px:
-            s = np.asarray(sclera_center_px, dtype=np.float64)
-            d0, d1 = (float(np.linalg.norm(q - s)) for q in projected)
-            sigma = max(p.sclera_sigma_frac * a_px, 1.0)
-            # a sclera box's error persists from frame to frame, so it must not add up where it is as large as
-            # the candidates' separation: weight by how well the separation clears two sigmas
-            weight = min(1.0, (spread / (2.0 * sigma)) ** 2)
-            evidence = float(np.clip(weight * (d1 * d1 - d0 * d0) / (2.0 * sigma * sigma), -p.evidence_clip,
-                                     p.evidence_clip))
+    seen = _sclera_distances(eyeballs, separation, sclera_center_px, K, p.frontal_deg, p.min_separation_px)
+    if seen is not None:
+        d0, d1, spread = seen
+        sigma = max(p.sclera_sigma_frac * a_px, 1.0)
+        # a sclera box's error persists from frame to frame, so it must not add up where it is as large as the
+        # candidates' separation: weight by how well the separation clears two sigmas
+        weight = min(1.0, (spread / (2.0 * sigma)) ** 2)
+        evidence = float(np.clip(weight * (d1 * d1 - d0 * d0) / (2.0 * sigma * sigma), -p.evidence_clip,
+                                 p.evidence_clip))
     new = evidence + still
     log_odds = float(np.clip((p.memory * prior if new else prior) + new, -p.max_log_odds, p.max_log_odds))
     undecided = followed if followed is not None else 0
@@ -396,15 +408,16 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     chosen = eyeballs[index]
     apart = float(np.linalg.norm(eyeballs[0] - eyeballs[1])) >= 2.0 * p.eyeball_sigma_mm
     sure = abs(log_odds) >= p.eyeball_update_log_odds and apart
-    eyeball, velocity = predicted, np.zeros(3) if state is None else state.eyeball_velocity
-    if predicted is None or state is None:
-        eyeball, velocity = (chosen, np.zeros(3)) if sure else (None, np.zeros(3))
-    elif sure:
-        residual = chosen - predicted
-        eyeball = predicted + p.eyeball_alpha * residual
-        velocity = state.eyeball_velocity + (p.eyeball_beta / dt) * residual
-    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, (rates[0], rates[1]), eyeball,
-                                  velocity)
+    if predicted is None:  # no reference yet, or the history expired: a sure choice starts one
+        eyeball, velocity = (chosen if sure else None), np.zeros(3)
+    else:
+        assert state is not None
+        eyeball, velocity = predicted, state.eyeball_velocity  # dead-reckoned while unsure
+        if sure:
+            residual = chosen - predicted
+            eyeball = predicted + p.eyeball_alpha * residual
+            velocity = state.eyeball_velocity + (p.eyeball_beta / dt) * residual
+    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, rates, eyeball, velocity)
 
 
 def _project(p: FloatArray, K: FloatArray) -> FloatArray:
