@@ -7,6 +7,11 @@ and, from any machine with the operator certificate, stop the arm.
     irisnav status --watch [--events OUT.jsonl]                       # follow: losses as they happen
     irisnav status --estop | --disable | --enable --operator NAME     # and wait for the arm to confirm
 
+An operator command has a unique id and its issue time; it is resent (same id) until the arm confirms it.
+``--enable`` gives up after ``--confirm-timeout`` and stops resending at once if the arm reports an e-stop
+issued after it (the arm would refuse it anyway). ``--estop`` never gives up: it keeps sending, through a
+network or router outage, until the arm confirms it or the operator stops it (Ctrl-C).
+
 A frozen service (stopped, deadlocked in the network stack) loses its token when its liveliness
 lease expires (``--lease-ms``; deploy/or.toml sets 1 s); one whose token stays but whose health
 reports stop (a stuck main loop) is shown as ``stalled``. Connect as any other client, e.g.
@@ -20,7 +25,8 @@ import json
 import threading
 import time
 import tomllib
-from collections.abc import Sequence
+import uuid
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -30,12 +36,23 @@ import zenoh
 
 from irisnav.bench.stats import table
 from schemas import ArmEnable, ArmState, DecodeError, EyePose, Header, Health, decode_any
-from services.common.bus import add_bus_args
+from services.common.bus import add_bus_args, config_from_args
 from services.common.errors import BadInput
-from services.common.run import Service, add_service_args, open_service, service_main
+from services.common.run import (
+    TLS_DAYS_LEFT,
+    Service,
+    add_service_args,
+    cert_days_left,
+    open_service,
+    service_main,
+)
 
 #: a service whose last health report is older than this many report periods is "stalled"
 STALLED_PERIODS = 3.5
+#: warn this many days before a certificate expires (zenoh closes the link when it does)
+CERT_WARN_DAYS = 30
+#: seconds between resends of an operator command
+RESEND_S = 0.5
 
 
 @dataclass
@@ -88,11 +105,17 @@ class Status:
             msg = decode_any(sample.payload.to_bytes(), str(sample.encoding))
         except DecodeError:
             return
+        key = str(sample.key_expr)
         with self.lock:
             if isinstance(msg, Health):
-                reports = self.services.setdefault(msg.service, ServiceView()).reports
+                if "/health/" not in key:
+                    return
+                # filed by the key it came on (which access control ties to the publisher's identity), not by
+                # the name inside it, which any publisher can write
+                name = key.rsplit("/", 1)[-1]
+                reports = self.services.setdefault(name, ServiceView()).reports
                 reports[:] = [*reports[-1:], msg]
-                self._event(event="health", service=msg.service, stamp_ns=msg.header.stamp_ns,
+                self._event(event="health", service=name, stamp_ns=msg.header.stamp_ns, state=msg.state,
                             counters=msg.counters)
             elif isinstance(msg, EyePose):
                 self.eye = msg
@@ -115,13 +138,22 @@ class Status:
                 state = "alive" if view.alive else ("lost" if view.since_ns else "missing")
                 if view.alive and age is not None and age > STALLED_PERIODS * health_period_s:
                     state = "stalled"
+                last = view.reports[-1] if view.reports else None
+                if view.alive and last is not None and last.state == "degraded":
+                    state = "degraded"  # alive but not healthy: its report says what failed
+                counters = dict(last.counters) if last is not None else {}
                 out[name] = {"state": state, "expected": name in expected, "report_age_s": age,
-                             "rates_hz": view.rates(),
-                             "counters": dict(view.reports[-1].counters) if view.reports else {}}
+                             "rates_hz": view.rates(), "counters": counters,
+                             "detail": last.detail if last is not None else "",
+                             "cert_days_left": counters.get(TLS_DAYS_LEFT)}
             arm = msgspec.to_builtins(self.arm) if self.arm is not None else None
             eye = ({"tracked": self.eye.tracked, "confidence": self.eye.confidence,
                     "age_s": (now - self.eye.header.stamp_ns) / 1e9} if self.eye is not None else None)
-        return {"services": out, "arm": arm, "eye": eye,
+        warnings = [f"{n}: its certificate expires in {s['cert_days_left']} days" for n, s in out.items()
+                    if s["cert_days_left"] is not None and s["cert_days_left"] < CERT_WARN_DAYS]
+        warnings += [f"{n} is DEGRADED: {s['detail'] or 'see its log'}" for n, s in out.items()
+                     if s["state"] == "degraded"]
+        return {"services": out, "arm": arm, "eye": eye, "warnings": warnings,
                 "missing": [n for n in expected if out[n]["state"] != "alive"]}
 
 
@@ -150,6 +182,20 @@ def render(snap: dict[str, Any], cell: str) -> str:
     if arm is not None:
         out += (f"\narm: {arm['mode']}, {'enabled' if arm['enabled'] else 'disabled'}, "
                 f"limit {arm['limit'] or '-'}, {'robot connected' if arm['connected'] else 'robot NOT connected'}")
+    for w in snap.get("warnings", []):
+        out += f"\nWARNING: {w}"
+    return out
+
+
+def own_cert_warnings(args: argparse.Namespace) -> list[str]:
+    out = []
+    for what, path in (("operator certificate", args.tls_cert), ("CA certificate", args.tls_ca)):
+        if path:
+            days = cert_days_left(path)
+            if days is None:
+                raise BadInput(f"certificate {path} cannot be read")
+            if days < CERT_WARN_DAYS:
+                out.append(f"the {what} {path} expires in {days} days: renew it (deploy/README.md)")
     return out
 
 
@@ -172,23 +218,53 @@ def expected_services(args: argparse.Namespace) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def command_arm(svc: Service, status: Status, args: argparse.Namespace) -> bool:
-    """Send the enable / disable / e-stop (again every 0.5 s) until the arm's state confirms it."""
-    want_enabled = bool(args.enable)
-    msg = ArmEnable(header=Header(seq=0, stamp_ns=time.time_ns(), frame_id="operator"), enable=want_enabled,
-                    estop=bool(args.estop), operator=args.operator)
-    svc.publisher.wait_matching("arm/enable", min(2.0, args.confirm_timeout), svc.stop)
-    deadline = time.monotonic() + args.confirm_timeout
-    sent_ns = 0
-    while time.monotonic() < deadline and not svc.stop.is_set():
-        if time.time_ns() - sent_ns > 500_000_000:
-            sent_ns = time.time_ns()
-            svc.publisher.put("arm/enable", msgspec.structs.replace(msg, header=Header(0, sent_ns, "operator")))
+def new_command(args: argparse.Namespace, issued_ns: int | None = None) -> ArmEnable:
+    """One operator decision: a unique id and its issue time, repeated by every resend."""
+    issued = time.time_ns() if issued_ns is None else issued_ns
+    return ArmEnable(header=Header(seq=0, stamp_ns=issued, frame_id="operator"), enable=bool(args.enable),
+                     estop=bool(args.estop), operator=args.operator, command_id=uuid.uuid4().hex, issued_ns=issued)
+
+
+def confirmed(msg: ArmEnable, arm: ArmState) -> bool:
+    if msg.estop:  # this e-stop, or a later one, holds the arm
+        return arm.mode == "estop" and arm.estop_ns >= msg.issued_ns
+    if arm.command_id != msg.command_id:
+        return False
+    return arm.enabled == msg.enable
+
+
+def command_arm(svc: Service, status: Status, args: argparse.Namespace,
+                say: Callable[[str], None] | None = None) -> bool:
+    """Send the enable / disable / e-stop (the same command, again every 0.5 s) until the arm's state confirms
+    it. An e-stop keeps going until confirmed or stopped by the operator; an enable gives up after
+    ``--confirm-timeout``, and at once if the arm reports an e-stop issued after it, or refuses it."""
+    say = say or (lambda text: print(text, flush=True))
+    msg = new_command(args)
+    svc.publisher.wait_matching("arm/enable", 2.0 if args.estop else min(2.0, args.confirm_timeout), svc.stop)
+    start = time.monotonic()
+    deadline = None if args.estop else start + args.confirm_timeout
+    sent, said, seq = -1e9, start, 0
+    while not svc.stop.is_set() and (deadline is None or time.monotonic() < deadline):
+        now = time.monotonic()
+        if now - sent >= RESEND_S:
+            sent, seq = now, seq + 1
+            svc.publisher.put("arm/enable", msgspec.structs.replace(msg, header=Header(seq, msg.issued_ns,
+                                                                                        "operator")))
         with status.lock:
             arm = status.arm
-        if arm is not None and arm.header.stamp_ns > sent_ns - 500_000_000 and arm.enabled == want_enabled and \
-                (arm.mode == "estop") == bool(args.estop):
-            return True
+        if arm is not None:
+            if confirmed(msg, arm):
+                return True
+            if not msg.estop and msg.enable and arm.estop_ns > msg.issued_ns:
+                say("the arm reports an e-stop given after this enable: not resending it (enable again to "
+                    "clear the e-stop)")
+                return False
+            if arm.command_refused.startswith(f"{msg.command_id}:"):
+                say(f"the arm refused the command: {arm.command_refused.split(':', 1)[1].strip()}")
+                return False
+        if msg.estop and now - said >= 2.0:
+            said = now
+            say(f"e-stop NOT confirmed yet after {now - start:.0f} s: still sending (Ctrl-C to give up)")
         svc.stop.wait(0.02)
     return False
 
@@ -209,7 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmd.add_argument("--disable", action="store_true", help="disable arm motion")
     cmd.add_argument("--enable", action="store_true", help="enable arm motion (an operator's decision)")
     p.add_argument("--operator", default="", help="who sends the command (logged by the arm)")
-    p.add_argument("--confirm-timeout", type=float, default=3.0, help="seconds to wait for the arm to confirm")
+    p.add_argument("--confirm-timeout", type=float, default=3.0,
+                   help="seconds to wait for the arm to confirm an enable or disable (an e-stop waits until "
+                        "confirmed or Ctrl-C)")
     add_service_args(p)
     add_bus_args(p)
     p.set_defaults(mode="client")
@@ -220,10 +298,17 @@ def body(args: argparse.Namespace) -> int:
     expected = expected_services(args)
     if not args.connect and not args.zenoh_config:
         args.connect = ["tcp/127.0.0.1:7447"]  # the one-machine graph's router
+    for w in own_cert_warnings(args):
+        print(f"WARNING: {w}", flush=True)
     events = open(args.events, "a") if args.events else None  # noqa: SIM115 - closed below
     status = Status(events, announce=args.watch)
+    conf = None
+    if args.estop:  # an e-stop must get out even if the router cannot be reached yet: keep retrying it
+        conf = config_from_args(args)
+        conf.insert_json5("connect/exit_on_failure", "false")
+        conf.insert_json5("connect/timeout_ms", "0")
     try:
-        with open_service("status", args) as svc:
+        with open_service("status", args, conf) as svc:
             subs = [svc.session.liveliness().declare_subscriber(svc.keys.alive_all(), status.on_liveliness,
                                                                  history=True)]
             subs += [svc.session.declare_subscriber(k, status.on_message)
@@ -244,6 +329,10 @@ def run(svc: Service, status: Status, args: argparse.Namespace, expected: list[s
         what = "e-stop" if args.estop else "enable" if args.enable else "disable"
         if command_arm(svc, status, args):
             print(f"arm confirmed {what}")
+        elif args.estop:
+            print("e-stop NOT confirmed: stopped by the operator before the arm confirmed it; stop the arm by "
+                  "other means (teach pendant, systemctl stop irisnav@arm)")
+            return 1
         else:
             print(f"arm did NOT confirm {what} within {args.confirm_timeout:g} s: is it running and reachable?")
             rc = 1

@@ -7,7 +7,7 @@ from typing import Literal
 
 import msgspec
 
-from schemas.base import Message, register
+from schemas.base import Message, check_name, check_text, register
 
 
 class Vector3(msgspec.Struct, frozen=True):
@@ -69,8 +69,17 @@ class ArmState(Message, frozen=True, kw_only=True):
     distance_mm: float | None = None
     error_deg: float | None = None
     rejected: int = 0
+    #: issue time of the latest e-stop the arm has seen (0: none since it started); an enable issued before it
+    #: is refused, and ``irisnav status`` stops resending an enable the moment this is newer than it
+    estop_ns: int = 0
+    #: the id of the last operator command the arm applied, and why it refused the last one it refused
+    command_id: str = ""
+    command_refused: str = ""
 
     def validate(self) -> None:
+        check_name("limit", self.limit, allow_empty=True)
+        check_name("command_id", self.command_id, allow_empty=True)
+        check_text("command_refused", self.command_refused, 256)
         self.tcp.validate()
         if self.target is not None:
             self.target.validate()
@@ -80,12 +89,24 @@ class ArmState(Message, frozen=True, kw_only=True):
 
 @register
 class ArmEnable(Message, frozen=True, kw_only=True):
-    """Operator command: enable/disable motion; ``estop`` stops at once and latches until re-enabled."""
+    """Operator command: enable/disable motion; ``estop`` stops at once and latches until a new enable.
+
+    ``command_id`` names one operator decision and ``issued_ns`` is when it was made (the operator console's
+    clock); resends repeat both, so the arm applies a command once. An enable not issued after the latest
+    e-stop is refused, so a late resend or a replay cannot undo an e-stop."""
 
     SCHEMA = "ArmEnable"
     enable: bool
     estop: bool = False
     operator: str = ""
+    command_id: str = ""
+    issued_ns: int = 0
+
+    def validate(self) -> None:
+        check_name("operator", self.operator, allow_empty=True)
+        check_name("command_id", self.command_id, allow_empty=True)
+        if self.issued_ns < 0:
+            raise ValueError(f"issued_ns {self.issued_ns} is negative")
 
 
 @register
@@ -98,3 +119,7 @@ class Health(Message, frozen=True, kw_only=True):
     counters: dict[str, int] = msgspec.field(default_factory=dict)
     rates_hz: dict[str, float] = msgspec.field(default_factory=dict)
     detail: str = ""
+
+    def validate(self) -> None:
+        check_name("service", self.service)
+        check_text("detail", self.detail)

@@ -8,12 +8,21 @@ version; on the wire it is MessagePack with the Zenoh encoding
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, ClassVar, TypeVar
 
 import msgspec
 
 ENCODING_PREFIX = "application/msgpack;irisnav."
+
+#: bounds every decoded message is held to (requirement: a single message must not stop a service, fill its
+#: memory or forge log lines): names (frame ids, stages, services, operators, labels) and free text, the number
+#: of items in any sequence or map, and the stages of a header's trace
+MAX_NAME = 64
+MAX_TEXT = 1024
+MAX_ITEMS = 4096
+MAX_TRACE = 32
 
 
 class DecodeError(ValueError):
@@ -53,6 +62,13 @@ class Header(msgspec.Struct, frozen=True):
     frame_id: str = "camera"
     trace: tuple[StageStamp, ...] = ()
 
+    def validate(self) -> None:
+        check_name("header frame_id", self.frame_id, allow_empty=True)
+        if len(self.trace) > MAX_TRACE:
+            raise ValueError(f"header trace has {len(self.trace)} stages (at most {MAX_TRACE})")
+        for st in self.trace:
+            check_name("trace stage", st.stage, allow_empty=True)
+
     def traced(self, stage: str, in_ns: int, out_ns: int | None = None) -> Header:
         """A copy with one more stage stamp appended (``out_ns`` defaults to now)."""
         out = time.time_ns() if out_ns is None else out_ns
@@ -68,6 +84,49 @@ class Message(msgspec.Struct, frozen=True, kw_only=True):
 
 
 M = TypeVar("M", bound=Message)
+
+
+def check_text(what: str, value: str, limit: int = MAX_TEXT) -> None:
+    """A string field: at most ``limit`` characters and no control characters (a newline would forge a log
+    line)."""
+    if len(value) > limit:
+        raise ValueError(f"{what} has {len(value)} characters (at most {limit})")
+    if any(ord(c) < 0x20 or 0x7F <= ord(c) < 0xA0 for c in value):
+        raise ValueError(f"{what} contains a control character")
+
+
+def check_name(what: str, value: str, allow_empty: bool = False) -> None:
+    if not value and not allow_empty:
+        raise ValueError(f"{what} is empty")
+    check_text(what, value, MAX_NAME)
+
+
+def check_values(obj: Any, where: str = "$", depth: int = 0) -> None:
+    """Every float of a decoded message finite, every string bounded (``MAX_TEXT``, no control characters),
+    every sequence or map at most ``MAX_ITEMS`` long. Bytes (pixels) are not looked into."""
+    if depth > 16:
+        raise ValueError(f"{where} is nested too deeply")
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            raise ValueError(f"{where} is not finite ({obj})")
+    elif isinstance(obj, str):
+        check_text(where, obj)
+    elif isinstance(obj, bytes | memoryview | bool | int) or obj is None:
+        return
+    elif isinstance(obj, tuple | list):
+        if len(obj) > MAX_ITEMS:
+            raise ValueError(f"{where} has {len(obj)} items (at most {MAX_ITEMS})")
+        for i, v in enumerate(obj):
+            check_values(v, f"{where}[{i}]", depth + 1)
+    elif isinstance(obj, dict):
+        if len(obj) > MAX_ITEMS:
+            raise ValueError(f"{where} has {len(obj)} entries (at most {MAX_ITEMS})")
+        for k, v in obj.items():
+            check_values(k, f"{where} key", depth + 1)
+            check_values(v, f"{where}[{k!r}]", depth + 1)
+    elif isinstance(obj, msgspec.Struct):
+        for name in obj.__struct_fields__:
+            check_values(getattr(obj, name), f"{where}.{name}", depth + 1)
 
 _REGISTRY: dict[str, type[Message]] = {}
 _DECODERS: dict[type[Message], msgspec.msgpack.Decoder[Any]] = {}
@@ -136,10 +195,14 @@ def _decode_checked(cls: type[M], major: int, payload: bytes) -> M:
         msg: M = _DECODERS[cls].decode(payload)
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
         raise Malformed(f"malformed {cls.SCHEMA}/{major}: {exc}") from exc
-    check = getattr(msg, "validate", None)
-    if check is not None:
-        try:
+    except RecursionError:  # deep nesting (e.g. in an unknown field msgspec skips): a bad message, not a crash
+        raise Malformed(f"malformed {cls.SCHEMA}/{major}: nested too deeply") from None
+    try:
+        msg.header.validate()
+        check = getattr(msg, "validate", None)
+        if check is not None:
             check()
-        except ValueError as exc:
-            raise Malformed(f"invalid {cls.SCHEMA}/{major}: {exc}") from exc
+        check_values(msg)
+    except (ValueError, TypeError, OverflowError, RecursionError) as exc:
+        raise Malformed(f"invalid {cls.SCHEMA}/{major}: {exc}") from None
     return msg

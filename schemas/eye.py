@@ -45,6 +45,12 @@ class EyePose(Message, frozen=True, kw_only=True):
                 raise ValueError(f"center_mm z={self.center_mm[2]} is not in front of the camera")
         if self.normal is not None:
             check_unit("normal", self.normal)
+        if self.eyeball_center_mm is not None and not all(math.isfinite(x) for x in self.eyeball_center_mm):
+            raise ValueError("eyeball_center_mm has a non-finite value")
+        if self.sclera_center_px is not None and not all(math.isfinite(x) for x in self.sclera_center_px):
+            raise ValueError("sclera_center_px has a non-finite value")
+        if self.iris is not None:
+            self.iris.validate()
         if not (math.isfinite(self.confidence) and 0.0 <= self.confidence <= 1.0):
             raise ValueError(f"confidence {self.confidence} is outside [0, 1]")
 
@@ -61,3 +67,11 @@ class EyeTruth(Message, frozen=True, kw_only=True):
     normal: Vec3
     eyeball_center_mm: Vec3
     iris_radius_mm: float
+
+    def validate(self) -> None:
+        self.iris.validate()
+        check_unit("normal", self.normal)
+        if not all(math.isfinite(x) for x in (*self.iris_center_px, *self.center_mm, *self.eyeball_center_mm)):
+            raise ValueError("truth has a non-finite value")
+        if not (math.isfinite(self.iris_radius_mm) and self.iris_radius_mm > 0):
+            raise ValueError(f"iris_radius_mm {self.iris_radius_mm} must be positive")

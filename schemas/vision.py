@@ -7,8 +7,11 @@ from typing import Literal
 
 import msgspec
 
-from schemas.base import Message, register
-from schemas.image import CHANNELS, PixelEncoding
+from schemas.base import Message, check_name, register
+from schemas.image import CHANNELS, PixelEncoding, check_size
+
+#: the most boxes one Regions message may carry (the detector keeps at most max_detections, default 100)
+MAX_BOXES = 300
 
 
 def _finite(name: str, *values: float) -> None:
@@ -28,6 +31,7 @@ class Box(msgspec.Struct, frozen=True):
     y1: float
 
     def validate(self) -> None:
+        check_name("box label", self.label)
         _finite(f"box {self.label}", self.score, self.x0, self.y0, self.x1, self.y1)
         if not (self.x1 > self.x0 and self.y1 > self.y0):
             raise ValueError(f"box {self.label} is empty: ({self.x0}, {self.y0})-({self.x1}, {self.y1})")
@@ -46,8 +50,7 @@ class Crop(msgspec.Struct, frozen=True):
     data: bytes
 
     def validate(self) -> None:
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"crop size {self.width}x{self.height} is not positive")
+        check_size("crop", self.width, self.height)
         expected = self.width * self.height * CHANNELS[self.encoding]
         if len(self.data) != expected:
             raise ValueError(f"crop has {len(self.data)} bytes, expected {expected}")
@@ -65,6 +68,9 @@ class Regions(Message, frozen=True, kw_only=True):
     skipped: int = 0
 
     def validate(self) -> None:
+        check_size("regions image", self.image_width, self.image_height)
+        if len(self.boxes) > MAX_BOXES:
+            raise ValueError(f"regions has {len(self.boxes)} boxes (at most {MAX_BOXES})")
         for b in self.boxes:
             b.validate()
         if self.crop is not None:
@@ -113,6 +119,7 @@ class IrisFit(Message, frozen=True, kw_only=True):
         if self.sclera_center_px is not None:
             _finite("sclera_center_px", *self.sclera_center_px)
         _finite("fit quality", self.residual_px, self.confidence)
+        check_name("fit reason", self.reason, allow_empty=True)
         if not 0.0 <= self.confidence <= 1.0:
             raise ValueError(f"confidence {self.confidence} is outside [0, 1]")
 

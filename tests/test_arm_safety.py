@@ -74,7 +74,10 @@ class Rig:
         return out
 
     def enable(self, enable: bool = True, estop: bool = False) -> None:
-        self.send("arm/enable", ArmEnable(header=Header(0, self.now_ns), enable=enable, estop=estop))
+        """An operator's command: a new decision each call (its own id, issued now)."""
+        self.n_commands = getattr(self, "n_commands", 0) + 1
+        self.send("arm/enable", ArmEnable(header=Header(0, self.now_ns), enable=enable, estop=estop,
+                                          command_id=f"rig-{self.n_commands}", issued_ns=self.now_ns))
 
     def run(self, seconds: float) -> None:
         for _ in range(round(seconds * 1e9 / DT_NS)):

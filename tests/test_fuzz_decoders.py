@@ -48,7 +48,7 @@ from services.common.bus import Received, decode_for_topic
 from services.common.images import frame_to_jpeg, image_to_array
 from services.common.topics import TOPIC_TYPES, Keys
 from tests.busutil import Collector, session, wait_alive
-from tests.golden.make_golden import samples
+from tests.golden.make_golden import HEADER, samples
 
 N = 10_000
 TYPES = registered()
@@ -58,7 +58,8 @@ SAMPLES: dict[str, Message] = {
     # a real (tiny) JPEG, so mutations exercise the image decoder and not only msgspec
     "CompressedImage": frame_to_jpeg(np.arange(16 * 12 * 3, dtype=np.uint8).reshape(12, 16, 3), Header(1, 2)),
     # an eye pose the arm accepts (in range, confident), so an enabled arm does move on some inputs
-    "EyePose": EyePose(header=Header(3, 4), tracked=True, center_mm=(8.0, 0.0, 215.0),
+    # (stamped at the golden header's time: the arm below runs its wall clock from there, so the pose is fresh)
+    "EyePose": EyePose(header=Header(3, HEADER.stamp_ns + 4), tracked=True, center_mm=(8.0, 0.0, 215.0),
                        normal=(0.0499376, 0.0, -0.9987523), confidence=0.95),
 }
 GOLDEN = {name: encode(msg)[0] for name, msg in SAMPLES.items()}
@@ -240,6 +241,7 @@ ARM_INPUTS = st.lists(st.binary(max_size=128).map(lambda b: (("eye", "arm/enable
 CFG = ArmConfig()
 HOME = BackendState(tcp=forward_kinematics(np.array(HOME_Q)))
 DT_NS = 8_000_000
+WALL0 = HEADER.stamp_ns - 1_000_000_000  # the arm's wall clock, against which the golden stamps are fresh
 ARM_SEEN: collections.Counter[str] = collections.Counter()
 
 
@@ -259,9 +261,9 @@ def _drive_arm(inputs: list[tuple[str, tuple[bytes, str]]]) -> None:
             msg = None
         if msg is not None:
             enabled = enabled or (isinstance(msg, ArmEnable) and msg.enable and not msg.estop)
-            node.handle(topic, msg, now)
+            node.handle(topic, msg, now, WALL0 + now)
         for _ in range(2):
-            out = node.tick(now, HOME)
+            out = node.tick(now, HOME, WALL0 + now)
             now += DT_NS
             moves = [c for c in out.commands if isinstance(c, ServoCommand | MoveCommand)]
             if not enabled:

@@ -288,7 +288,7 @@ def test_replayed_frames_through_fresh_stages_give_the_same_eye_poses(tmp_path: 
         for name in ("detect", "fit", "pose"):
             wait_alive(s, KEYS.alive(name), 30)
         rp = subprocess.run([PY, "-m", "irisnav", "replay", str(mcap), "--keys", "image", "--keys", "camera_info",
-                             "--ack", "eye", "--as-fast-as-possible", "--connect", router],
+                             "--ack", "eye", "--as-fast-as-possible", "--into-recorded-cell", "--connect", router],
                             capture_output=True, text=True, timeout=60, env=dict(os.environ, **env))
         assert rp.returncode == 0 and "ack_timeout" not in rp.stderr, rp.stderr
         replayed = eye_poses(col.wait("eye", lambda m: len(m) >= EYE_FRAMES))
@@ -350,7 +350,8 @@ def test_replay_selects_keys_keeps_timing_and_remaps_the_cell(tmp_path: Path, en
                             timeout=60, env=full_env)
         assert rp.returncode == 0, rp.stderr
         rp2 = subprocess.run([PY, "-m", "irisnav", "replay", str(log), "--keys", "arm/*", "--as-fast-as-possible",
-                              "--connect", endpoint(port)], capture_output=True, text=True, timeout=60, env=full_env)
+                              "--include-arm", "--into-recorded-cell", "--connect", endpoint(port)],
+                             capture_output=True, text=True, timeout=60, env=full_env)
         assert rp2.returncode == 0, rp2.stderr
         time.sleep(0.3)
     lab = taps.on("irisnav/lab/")

@@ -34,7 +34,12 @@ def test_golden_bytes_decode_to_the_same_message(name: str) -> None:
     cls = type(msg)
     data = (GOLDEN / f"{name}.v{cls.MAJOR}.msgpack").read_bytes()
     assert decode(cls, data, encoding_of(cls)) == msg
-    assert encode(msg)[0] == data, "encoding changed: bump the major or add fields with defaults only"
+    # The encoding may only have grown by fields with defaults (a minor change): every field of the golden
+    # bytes is still there with the same value, and each new one is a field that has a default.
+    old, now = msgspec.msgpack.decode(data), msgspec.msgpack.decode(encode(msg)[0])
+    assert {k: now.get(k) for k in old} == old, "encoding changed: bump the major or add fields with defaults only"
+    with_default = {f.encode_name for f in msgspec.structs.fields(cls) if f.required is False}
+    assert set(now) - set(old) <= with_default, "a new field without a default is a major change"
 
 
 def test_every_registered_type_has_a_golden_file() -> None:

@@ -13,11 +13,17 @@
 # check its subject alternative names against the endpoint they dial (verify_name_on_connect), so
 # --router-san must list the vision PC's host name and/or address, e.g.
 #   --router-san DNS:vision-pc,IP:192.168.10.2
-# (default DNS:vision-pc,DNS:localhost,IP:127.0.0.1).
+# (default DNS:vision-pc,DNS:localhost,IP:127.0.0.1). DNS:localhost and IP:127.0.0.1 are always added:
+# the vision PC's own services dial the router on tls/localhost:7447.
+#
+# Expiry: identity number k (in the order given) gets --days minus 7*k days, so no two certificates
+# expire on the same day (zenoh closes a link when its certificate expires: close_link_on_expiration)
+# and renewals come one at a time; `irisnav status` warns 30 days ahead.
 #
 # The CA key (OUT_DIR/ca.key) signs new certificates: keep it off the OR machines. An existing
 # CA in OUT_DIR is reused, so running the script again with a new IDENTITY adds one certificate.
-# This is a TEST CA: for a clinical installation use the hospital's PKI with the same names.
+# This is a TEST CA. For a clinical installation use a CA dedicated to this robot cell (not a
+# hospital-wide one: any certificate with CN=operator from a trusted CA may enable the arm).
 set -euo pipefail
 
 usage() { sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit "${1:-0}"; }
@@ -38,6 +44,8 @@ while [[ $# -gt 0 ]]; do
   esac
 done
 [[ ${#ids[@]} -gt 0 ]] || ids=(router capture detect fit pose recorder arm operator)
+[[ $router_san == *DNS:localhost* ]] || router_san="$router_san,DNS:localhost"
+[[ $router_san == *IP:127.0.0.1* ]] || router_san="$router_san,IP:127.0.0.1"
 command -v openssl >/dev/null || { echo "make-certs.sh: openssl is not installed (apt-get install openssl)" >&2; exit 2; }
 
 mkdir -p "$out"
@@ -49,7 +57,9 @@ if [[ ! -f "$out/ca.key" || ! -f "$out/ca.crt" ]]; then
     -out "$out/ca.crt" 2>/dev/null
 fi
 
+k=0
 for id in "${ids[@]}"; do
+  id_days=$(( days - 7 * k > 1 ? days - 7 * k : 1 )); k=$((k + 1))
   [[ $id =~ ^[A-Za-z0-9_-]+$ ]] || { echo "make-certs.sh: identity '$id' may only contain letters, digits, _ and -" >&2; exit 2; }
   ext=$(mktemp)
   {
@@ -66,7 +76,7 @@ for id in "${ids[@]}"; do
   openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$out/$id.key"
   openssl req -new -key "$out/$id.key" -subj "/O=irisnav/CN=$id" -out "$out/$id.csr" 2>/dev/null
   openssl x509 -req -in "$out/$id.csr" -CA "$out/ca.crt" -CAkey "$out/ca.key" -CAcreateserial -sha256 \
-    -days "$days" -extfile "$ext" -out "$out/$id.crt" 2>/dev/null
+    -days "$id_days" -extfile "$ext" -out "$out/$id.crt" 2>/dev/null
   rm -f "$out/$id.csr" "$ext"
 done
 chmod 644 "$out"/*.crt

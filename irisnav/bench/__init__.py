@@ -1,4 +1,4 @@
-"""``irisnav bench {transport,pipeline,arm,recorder,faults}``: commands that print figures (and --json OUT)."""
+"""``irisnav bench {transport,pipeline,arm,recorder,faults,soak}``: commands that print figures (and --json OUT)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ BENCHES = {
     "arm": "irisnav.bench.arm",
     "recorder": "irisnav.bench.recorder",
     "faults": "irisnav.bench.faults",
+    "soak": "irisnav.bench.soak",
 }
 
 

@@ -20,6 +20,7 @@ import math
 import tempfile
 import threading
 import time
+import uuid
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -108,9 +109,12 @@ def enable_arm(session: zenoh.Session, keys: Keys, is_enabled: Callable[[], bool
     says motion is enabled), ``stop`` is set or ``timeout_s`` passes; returns ``is_enabled()``."""
     deadline = time.monotonic() + timeout_s
     seq = 0
+    command_id, issued, decided = "", 0, -1e9
     while time.monotonic() < deadline and not stop.is_set() and not is_enabled():
+        if time.monotonic() - decided > 5.0:  # resends repeat one command; a new one every 5 s (the arm refuses
+            command_id, issued, decided = uuid.uuid4().hex, time.time_ns(), time.monotonic()  # old enables)
         payload, enc = encode(ArmEnable(header=Header(seq=seq, stamp_ns=time.time_ns()), enable=True,
-                                        operator=operator))
+                                        operator=operator, command_id=command_id, issued_ns=issued))
         session.put(keys.topic("arm/enable"), payload, encoding=zenoh.Encoding(enc))
         seq += 1
         stop.wait(0.3)

@@ -9,11 +9,13 @@ import argparse
 import time
 from collections.abc import Sequence
 
+from schemas import DecodeError
 from services.arm.backend import ArmBackend, ArmConnectError, apply_commands
 from services.arm.config import ArmConfig
 from services.arm.node import ArmNode
+from services.common.bus import Received, decode_for_topic
 from services.common.errors import BadInput
-from services.common.run import Service, dispatch, open_service, publish_traced, service_main
+from services.common.run import Service, open_service, publish_traced, service_main
 from services.common.stage import stage_parser, stage_settings
 
 
@@ -35,6 +37,24 @@ def make_backend(cfg: ArmConfig) -> ArmBackend:
     return SimUR5e(dt_s=1.0 / cfg.control_rate_hz, clock=time.monotonic)
 
 
+def dispatch(svc: Service, node: ArmNode, item: Received) -> None:
+    """Decode one received sample (a bad one is rejected with a counted, logged reason) and hand it to the node
+    with its arrival time on the monotonic clock (freshness) and the wall clock (to judge its stamp)."""
+    try:
+        msg = decode_for_topic(item)
+    except DecodeError as exc:
+        svc.counters[f"rejected.{exc.reason}"] += 1
+        svc.log.warning("rejected message on %s: %s", item.topic, exc)
+        return
+    try:
+        outs = node.handle(item.topic, msg, item.arrival_mono_ns or time.monotonic_ns(), item.arrival_ns)
+    except Exception:  # a node bug must not take the service down; count and log it
+        svc.counters["rejected.node_error"] += 1
+        svc.log.exception("node failed on %s seq=%s", item.topic, msg.header.seq)
+        return
+    publish_traced(svc, "arm", outs, item.arrival_ns)
+
+
 def control_loop(svc: Service, node: ArmNode, backend: ArmBackend, rate_hz: float) -> None:
     period = 1.0 / rate_hz
     next_t = time.monotonic() + period
@@ -44,13 +64,13 @@ def control_loop(svc: Service, node: ArmNode, backend: ArmBackend, rate_hz: floa
             item = svc.inbox.get(timeout=min(wait, period))
             if item is None:
                 continue
-            dispatch(svc, "arm", node, item)
+            dispatch(svc, node, item)
             urgent = item.topic == "arm/enable"  # an e-stop or disable acts at once, not next tick
         if not urgent:  # the regular tick; an urgent one runs in between and leaves the schedule alone
             next_t += period
             if next_t <= time.monotonic():  # fell behind (a busy machine): skip, do not burst
                 next_t = time.monotonic() + period
-        tick = node.tick(time.time_ns(), backend.state())
+        tick = node.tick(time.monotonic_ns(), backend.state(), time.time_ns())
         result = apply_commands(backend, tick.commands)
         if result.refused:
             svc.counters["command_refused"] += len(result.refused)

@@ -74,6 +74,10 @@ class MoveCommand:
     tcp: FloatArray
     speed_mm_s: float
     accel_mm_s2: float
+    #: the rotation limits of the move (a backend that can set them separately does; the speed is already
+    #: chosen so the rotation keeps within them)
+    w_max_rad_s: float | None = None
+    alpha_max_rad_s2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -91,7 +95,8 @@ class ArmBackend(Protocol):
 
     def servo(self, tcp: FloatArray) -> None: ...
 
-    def move(self, tcp: FloatArray, speed_mm_s: float, accel_mm_s2: float) -> None: ...
+    def move(self, tcp: FloatArray, speed_mm_s: float, accel_mm_s2: float, w_max_rad_s: float | None = None,
+             alpha_max_rad_s2: float | None = None) -> None: ...
 
     def stop(self) -> None: ...
 
@@ -113,7 +118,7 @@ def apply_commands(backend: ArmBackend, commands: list[Command]) -> ApplyResult:
             if isinstance(cmd, ServoCommand):
                 backend.servo(cmd.tcp)
             elif isinstance(cmd, MoveCommand):
-                backend.move(cmd.tcp, cmd.speed_mm_s, cmd.accel_mm_s2)
+                backend.move(cmd.tcp, cmd.speed_mm_s, cmd.accel_mm_s2, cmd.w_max_rad_s, cmd.alpha_max_rad_s2)
             else:
                 backend.stop()
             result.sent += 1

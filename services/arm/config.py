@@ -30,8 +30,14 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     w_max_deg_s: float = 20.0
     a_max_mm_s2: float = 100.0
     alpha_max_deg_s2: float = 40.0
-    # pose freshness and quality
+    # pose freshness and quality: ``stale_ms`` without an accepted pose (monotonic clock, at arrival) stops the arm;
+    # a pose's stamp (capture time, the camera PC's clock) must also be at most ``max_pose_age_ms`` old by the
+    # robot PC's clock, give or take ``max_clock_skew_ms`` (the clocks are synchronised: chrony, deploy/README.md)
     stale_ms: float = 150.0
+    max_pose_age_ms: float = 250.0
+    max_clock_skew_ms: float = 50.0
+    # an operator command (enable) must have been issued within ``command_max_age_s`` by the robot PC's clock
+    command_max_age_s: float = 10.0
     min_confidence: float = 0.5
     max_gaze_angle_deg: float = 60.0
     min_eye_distance_mm: float = 120.0
@@ -57,6 +63,21 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     workspace_max_mm: Vec3 = (700.0, 700.0, 900.0)
     max_jump_mm: float = 25.0
     max_jump_deg: float = 10.0
+    # target motion per unit time: a new target may be at most max_jump + rate * age from every target accepted
+    # in the last target_rate_window_s (so small steps cannot add up to a large, fast move)
+    max_target_speed_mm_s: float = 60.0
+    max_target_rate_deg_s: float = 25.0
+    target_rate_window_s: float = 2.0
+    # the camera's optical axis (base frame) within max_camera_tilt_deg of camera_axis_base, for targets and
+    # every command
+    camera_axis_base: Vec3 = (0.0, 0.0, -1.0)
+    max_camera_tilt_deg: float = 60.0
+    # the robot must follow: the measured TCP within max_follow_error_mm / _deg of the commanded pose (servo), or
+    # on the way to and then at the move's goal (step), or the arm stops (``not_following``) after
+    # follow_window_ms
+    max_follow_error_mm: float = 15.0
+    max_follow_error_deg: float = 5.0
+    follow_window_ms: float = 150.0
     step_min_mm: float = 1.0
     step_min_deg: float = 0.5
     # hand-eye: TCP -> camera, as xyz (mm) + fixed-axis roll/pitch/yaw (deg), or a 4x4 row-major
@@ -82,10 +103,19 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                      "a_max_mm_s2", "alpha_max_deg_s2", "stale_ms", "min_eye_distance_mm", "max_jump_mm",
                      "max_jump_deg", "connect_timeout_s", "call_timeout_s", "reconnect_initial_s",
                      "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2",
-                     "eyeball_tau_s", "eyeball_reset_s", "normal_sigma_deg", "iris_center_sigma_mm"):
+                     "eyeball_tau_s", "eyeball_reset_s", "normal_sigma_deg", "iris_center_sigma_mm",
+                     "max_pose_age_ms", "command_max_age_s", "max_target_speed_mm_s", "max_target_rate_deg_s",
+                     "target_rate_window_s", "max_follow_error_mm", "max_follow_error_deg", "follow_window_ms"):
             _positive(name, getattr(self, name))
         for name in ("smoothing_tau_s", "step_min_mm", "step_min_deg", "eyeball_margin_mm"):
             _non_negative(name, getattr(self, name))
+        _in_range("max_clock_skew_ms", self.max_clock_skew_ms, 0.0, 1000.0)
+        _in_range("max_camera_tilt_deg", self.max_camera_tilt_deg, 0.0, 180.0)
+        _finite_vec("camera_axis_base", self.camera_axis_base)
+        if math.sqrt(sum(x * x for x in self.camera_axis_base)) < 1e-6:
+            raise ArmConfigError(f"camera_axis_base={self.camera_axis_base} is not a direction")
+        if self.max_pose_age_ms + self.max_clock_skew_ms > 2000.0:
+            raise ArmConfigError("max_pose_age_ms + max_clock_skew_ms must stay below 2000 ms")
         _in_range("min_confidence", self.min_confidence, 0.0, 1.0)
         _in_range("max_gaze_angle_deg", self.max_gaze_angle_deg, 0.0, 90.0)
         _in_range("eyeball_min_tilt_deg", self.eyeball_min_tilt_deg, 0.0, 60.0)

@@ -283,6 +283,31 @@ def limit_step(m: Motion, goal: FloatArray, lim: Limits, dt: float) -> Motion:
     return Motion(transform(R, m.pose[:3, 3] + v * dt), v, w)
 
 
+def trapezoid_time(dist: float, v_max: float, a_max: float) -> float:
+    """How long a move of ``dist`` from rest to rest takes at most ``v_max`` and ``a_max`` (s)."""
+    if dist <= 0.0:
+        return 0.0
+    if dist <= v_max * v_max / a_max:
+        return 2.0 * math.sqrt(dist / a_max)
+    return dist / v_max + v_max / a_max
+
+
+def segment_distance(p: FloatArray, a: FloatArray, b: FloatArray) -> float:
+    """Distance of point ``p`` from the segment a-b."""
+    ab = b - a
+    n2 = float(np.dot(ab, ab))
+    s = 0.0 if n2 < _EPS else min(1.0, max(0.0, float(np.dot(p - a, ab)) / n2))
+    return float(np.linalg.norm(p - (a + s * ab)))
+
+
+def axis_tilt(T_base_cam: FloatArray, axis: tuple[float, float, float]) -> float:
+    """Angle (rad) between a camera's optical axis (its z axis, base frame) and the direction ``axis``."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    z = T_base_cam[:3, 2]
+    return math.atan2(float(np.linalg.norm(np.cross(z, a))), float(np.dot(z, a)))
+
+
 def in_box(p: FloatArray, lo: tuple[float, float, float], hi: tuple[float, float, float]) -> bool:
     return bool(np.all(p >= np.asarray(lo)) and np.all(p <= np.asarray(hi)))
 

@@ -1,11 +1,24 @@
 """The arm stage as a state machine: eye poses and enable commands in, backend commands and
-arm/target, arm/state messages out. No I/O and no clock: the shell passes ``now_ns`` and the
-backend's state, and applies the returned commands to the backend.
+arm/target, arm/state messages out. No I/O and no clock: the shell passes ``now_ns`` (a monotonic
+clock: every timeout runs on it), ``wall_ns`` (the robot PC's wall clock, only to judge message
+stamps, which come from other machines' clocks) and the backend's state, and applies the returned
+commands to the backend.
 
 Rules (see :mod:`services.arm.safety` for their names):
-- no motion until ``arm/enable`` enables it; a disable, an e-stop (latched until the next enable),
+- no motion until ``arm/enable`` enables it; a disable, an e-stop (latched until a new enable),
   or a robot protective/emergency stop or lost connection stops it, and the last two also
   disable motion, so it resumes only after a new enable;
+- operator commands carry an id and an issue time: a command id already applied is ignored
+  (resends are idempotent), an enable issued more than ``command_max_age_s`` ago (or in the future)
+  is refused, and so is an enable not issued after the latest e-stop, or one without an id while an
+  e-stop is latched: only a new, deliberate enable clears the latch;
+- a pose's stamp must be fresh by the robot PC's clock (``max_pose_age_ms`` +- ``max_clock_skew_ms``)
+  and newer than the last accepted pose's (no replays);
+- targets move at most ``max_target_speed_mm_s`` / ``max_target_rate_deg_s`` (beyond the jump
+  allowance) from every target accepted in the last ``target_rate_window_s``, and the camera's
+  orientation stays within ``max_camera_tilt_deg`` of ``camera_axis_base`` (targets and commands);
+- the measured TCP must follow the command (``max_follow_error_mm``/``_deg`` for
+  ``follow_window_ms``), or the arm stops (``not_following``) and needs a new enable;
 - only tracked, valid, confident eye poses in range make targets; a target whose TCP or camera
   would leave the workspace box is rejected; while enabled, a target more than
   ``max_jump_mm``/``max_jump_deg`` from the previous accepted one is rejected (the reference is
@@ -23,7 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,7 +57,6 @@ from services.arm.core import (
     eyeball_in_base,
     fuse_directions,
     gaze_error,
-    in_box,
     interpolate,
     is_finite_pose,
     limit_step,
@@ -52,7 +64,9 @@ from services.arm.core import (
     normal_sigma,
     pose_delta,
     pose_to_msg,
+    segment_distance,
     tcp_target,
+    trapezoid_time,
 )
 
 log = logging.getLogger("irisnav.arm")
@@ -67,6 +81,20 @@ class Eyeball:
     center: FloatArray
     info: float
     ns: int
+
+
+@dataclass(frozen=True)
+class StepMove:
+    """A step move under way: where it started (measured TCP), its goal, when (monotonic ns), how long it takes."""
+
+    start: FloatArray
+    goal: FloatArray
+    t0_ns: int
+    duration_s: float
+
+
+#: how many operator command ids the arm remembers (resends of these are ignored)
+SEEN_COMMANDS = 256
 
 
 @dataclass
@@ -104,16 +132,28 @@ class ArmNode:
         self._last_limit: str | None = None
         self._state_seq = 0
         self.rejected = 0
+        self._estop_ns = 0  # issue time of the latest e-stop (operator console clock)
+        self._seen: OrderedDict[str, None] = OrderedDict()  # operator command ids already applied
+        self._command_id = ""
+        self._command_refused = ""
+        self._eye_stamp: tuple[int, int] | None = None  # (stamp_ns, seq) of the last accepted pose
+        self._recent: deque[tuple[int, FloatArray]] = deque()  # accepted targets, (monotonic ns, target)
+        self._step: StepMove | None = None
+        self._diverged_ns: int | None = None  # since when the robot is not following the command
+        self._fault = ""  # a rule that stopped and disabled the arm until a new enable (not_following)
 
     # ---- messages -----------------------------------------------------------------------------
-    def handle(self, topic: str, msg: Message, now_ns: int) -> Outgoing:
+    def handle(self, topic: str, msg: Message, now_ns: int, wall_ns: int | None = None) -> Outgoing:
+        """``now_ns``: monotonic arrival time; ``wall_ns``: the wall clock then (default: ``now_ns``, for
+        callers whose one clock is both)."""
+        wall = now_ns if wall_ns is None else wall_ns
         self.counters[f"received.{topic}"] += 1
         if topic == "eye":
             if isinstance(msg, EyePose):
-                return self._on_eye(msg, now_ns)
+                return self._on_eye(msg, now_ns, wall)
         elif topic == "arm/enable":
             if isinstance(msg, ArmEnable):
-                self._on_enable(msg)
+                self._on_enable(msg, wall)
                 return []
         else:
             self._reject("unknown_topic", f"topic {topic!r} is not an arm input")
@@ -121,25 +161,67 @@ class ArmNode:
         self._reject("bad_message", f"{type(msg).__name__} is not a valid message for topic {topic!r}")
         return []
 
-    def _on_enable(self, msg: ArmEnable) -> None:
-        who = f" by {msg.operator}" if msg.operator else ""
+    def _on_enable(self, msg: ArmEnable, wall_ns: int) -> None:
+        who = f" by {msg.operator!r}" if msg.operator else ""
+        cid = msg.command_id
+        issued = msg.issued_ns or msg.header.stamp_ns
+        if cid and cid in self._seen:  # a resend of a command already applied: idempotent
+            self.counters["duplicate_command"] += 1
+            return
         if msg.estop:
+            # an e-stop is always obeyed; its issue time orders it against enables (one from a console whose
+            # clock runs ahead counts from when it arrived)
             self.estop, self.enabled = True, False
+            self._estop_ns = max(self._estop_ns, min(issued, wall_ns))
+            self._applied(cid)
             self.counters["estop"] += 1
-            log.warning("arm: E-STOP%s: motion stopped, latched until the next enable", who)
-        elif msg.enable:
-            self.estop, self.enabled, self._acquired, self._eyeball = False, True, False, None
-            self.counters["enabled"] += 1
-            log.info("arm: motion enabled%s", who)
-        else:
+            log.warning("arm: E-STOP%s (command %r): motion stopped, latched until a new enable", who, cid)
+            return
+        if not msg.enable:
             self.enabled = False
+            self._applied(cid)
             self.counters["disabled"] += 1
             log.info("arm: motion disabled%s", who)
-
-    def _on_eye(self, eye: EyePose, now_ns: int) -> Outgoing:
-        reason = safety.check_eye(eye, self.cfg)
+            return
+        reason = self._enable_refused(cid, issued, wall_ns)
         if reason:
-            return self._reject(reason, f"eye pose seq={eye.header.seq} rejected: {reason}")
+            self._command_refused = f"{cid or '-'}: {reason}"
+            self._reject(reason, f"enable{who} (command {cid!r}) refused: {reason}")
+            return
+        self.estop, self.enabled, self._acquired, self._eyeball = False, True, False, None
+        self._fault, self._recent, self._eye_stamp = "", deque(), None
+        self._applied(cid)
+        self.counters["enabled"] += 1
+        log.info("arm: motion enabled%s (command %r)", who, cid)
+
+    def _enable_refused(self, cid: str, issued_ns: int, wall_ns: int) -> str:
+        age_s = (wall_ns - issued_ns) / 1e9
+        if age_s > self.cfg.command_max_age_s + self.cfg.max_clock_skew_ms / 1e3 or \
+                age_s < -self.cfg.max_clock_skew_ms / 1e3:
+            return safety.STALE_COMMAND
+        if issued_ns <= self._estop_ns:
+            return safety.ENABLE_BEFORE_ESTOP
+        if self.estop and not cid:
+            return safety.ENABLE_WITHOUT_ID
+        return ""
+
+    def _applied(self, cid: str) -> None:
+        self._command_refused = ""
+        if not cid:
+            return
+        self._command_id = cid
+        self._seen[cid] = None
+        while len(self._seen) > SEEN_COMMANDS:
+            self._seen.popitem(last=False)
+
+    def _on_eye(self, eye: EyePose, now_ns: int, wall_ns: int) -> Outgoing:
+        reason = safety.check_eye(eye, self.cfg) or safety.check_stamp(eye.header.stamp_ns, wall_ns, self.cfg)
+        if not reason and self._eye_stamp is not None and \
+                (eye.header.stamp_ns, eye.header.seq) <= self._eye_stamp:
+            reason = safety.REPLAYED
+        if reason:
+            return self._reject(reason, f"eye pose seq={eye.header.seq} stamp={eye.header.stamp_ns} rejected: "
+                                        f"{reason}")
         if self._backend is None or not self._backend.connected or not is_finite_pose(self._backend.tcp):
             return self._reject(safety.NO_ARM_STATE, "eye pose rejected: no arm state yet")
         assert eye.center_mm is not None and eye.normal is not None  # check_eye guarantees both
@@ -150,10 +232,17 @@ class ArmNode:
         eye_b = eye_in_base(T_base_cam, center, normal)
         target = tcp_target(eye_b, T_base_tcp, self.T_tcp_cam, self.cfg.standoff_mm)
         reference = self._target if self.enabled and self._acquired else None
-        reason = safety.check_target(target, eye_b, reference, self.cfg, self.T_tcp_cam)
+        window_ns = self.cfg.target_rate_window_s * 1e9
+        while self._recent and now_ns - self._recent[0][0] > window_ns:
+            self._recent.popleft()
+        recent = self._recent if reference is not None else ()
+        reason = safety.check_target(target, eye_b, reference, self.cfg, self.T_tcp_cam, recent, now_ns)
         if reason:
             return self._reject(reason, f"target from eye pose seq={eye.header.seq} rejected: {reason}")
         self._eye, self._eye_ns, self._target = eye_b, now_ns, target
+        self._eye_stamp = (eye.header.stamp_ns, eye.header.seq)
+        if self.enabled:
+            self._recent.append((now_ns, target))
         self._track_eyeball(eyeball, now_ns)
         self._last_reject = self._last_logged = ""
         if self._goal is None or not self._acquired:
@@ -230,13 +319,16 @@ class ArmNode:
         return []
 
     def _tcp_at(self, stamp_ns: int) -> FloatArray:
-        """The TCP pose when the frame was captured (nearest tick), or the latest if out of range."""
+        """The TCP pose when the frame was captured (nearest tick by the wall clock), or the latest if out of
+        range."""
         if self._history and self._history[0][0] <= stamp_ns <= self._history[-1][0]:
             return min(self._history, key=lambda h: abs(h[0] - stamp_ns))[1]
         return self._last_tcp
 
     # ---- control tick -------------------------------------------------------------------------
-    def tick(self, now_ns: int, backend: BackendState) -> ArmTick:
+    def tick(self, now_ns: int, backend: BackendState, wall_ns: int | None = None) -> ArmTick:
+        """``now_ns``: monotonic; ``wall_ns``: the wall clock (stamps of arm/state; default ``now_ns``)."""
+        wall = now_ns if wall_ns is None else wall_ns
         dt = 1.0 / self.cfg.control_rate_hz
         if self._last_tick_ns is not None:
             dt = min(max((now_ns - self._last_tick_ns) / 1e9, 1e-4), 0.1)
@@ -244,12 +336,19 @@ class ArmNode:
         self._backend = backend
         if backend.connected and is_finite_pose(backend.tcp):
             self._last_tcp = backend.tcp
-            self._history.append((now_ns, backend.tcp))
+            self._history.append((wall, backend.tcp))
         if backend.limit and self.enabled:
             self.enabled = False
             self.counters["disabled"] += 1
             log.warning("arm: motion disabled by the robot: %s%s; re-enable to resume", backend.limit,
                         f" ({backend.detail})" if backend.detail else "")
+        if self.enabled and not self._following(now_ns, backend):
+            self.enabled, self._fault = False, safety.NOT_FOLLOWING
+            self.counters["disabled"] += 1
+            self.counters[f"rejected.{safety.NOT_FOLLOWING}"] += 1
+            log.warning("arm: the robot does not follow the command (measured TCP off by more than %.1f mm / "
+                        "%.1f deg for %.0f ms): stopped and disabled; re-enable to resume",
+                        self.cfg.max_follow_error_mm, self.cfg.max_follow_error_deg, self.cfg.follow_window_ms)
         out = ArmTick()
         limit = self._limit(now_ns, backend)
         if not limit:
@@ -258,10 +357,34 @@ class ArmNode:
             if self._moving:
                 out.commands.append(StopCommand(limit))
                 self.counters["commands.stop"] += 1
-            self._moving, self._motion, self._last_move = False, None, None
+            self._moving, self._motion, self._last_move, self._step = False, None, None, None
+            self._diverged_ns = None
         if self._state_due(now_ns, limit):
-            out.messages.append(("arm/state", self._state_msg(now_ns, backend, limit)))
+            out.messages.append(("arm/state", self._state_msg(wall, backend, limit)))
         return out
+
+    def _following(self, now_ns: int, backend: BackendState) -> bool:
+        """False once the measured TCP has been off the command for longer than ``follow_window_ms``."""
+        cfg = self.cfg
+        if not self._moving or not backend.connected or not is_finite_pose(backend.tcp):
+            self._diverged_ns = None
+            return True
+        off = False
+        if self._motion is not None:  # servo: the measured TCP near the last commanded pose
+            dist, ang = pose_delta(self._motion.pose, backend.tcp)
+            off = dist > cfg.max_follow_error_mm or math.degrees(ang) > cfg.max_follow_error_deg
+        elif self._step is not None:  # step: on the way from the start to the goal, and there in time
+            m = self._step
+            off = segment_distance(backend.tcp[:3, 3], m.start[:3, 3], m.goal[:3, 3]) > cfg.max_follow_error_mm
+            if now_ns > m.t0_ns + (m.duration_s + cfg.follow_window_ms / 1e3) * 1e9:
+                dist, ang = pose_delta(m.goal, backend.tcp)
+                off = off or dist > cfg.max_follow_error_mm or math.degrees(ang) > cfg.max_follow_error_deg
+        if not off:
+            self._diverged_ns = None
+            return True
+        if self._diverged_ns is None:
+            self._diverged_ns = now_ns
+        return now_ns - self._diverged_ns <= cfg.follow_window_ms * 1e6
 
     def _limit(self, now_ns: int, backend: BackendState) -> str:
         if self.estop:
@@ -269,7 +392,7 @@ class ArmNode:
         if backend.limit:
             return backend.limit
         if not self.enabled:
-            return safety.NOT_ENABLED
+            return self._fault or safety.NOT_ENABLED
         if not self._acquired or safety.is_stale(self._eye_ns, now_ns, self.cfg):
             return self._last_reject or safety.STALE_POSE
         return ""
@@ -283,28 +406,41 @@ class ArmNode:
         if self.cfg.mode == "servo":
             motion = self._motion or at_rest(self._backend.tcp)
             motion = limit_step(motion, self._goal, self.limits, dt)
-            if not self._in_workspace(motion.pose):
-                return safety.WORKSPACE
+            reason = safety.check_pose_in_space(motion.pose, self.cfg, self.T_tcp_cam)
+            if reason:
+                return reason
             self._motion = motion
             out.commands.append(ServoCommand(motion.pose))
             self.counters["commands.servo"] += 1
             self._moving = True
             return ""
         if self._last_move is None or self._moved_enough(self._last_move, self._goal):
-            if not self._in_workspace(self._goal):
-                return safety.WORKSPACE
-            out.commands.append(MoveCommand(self._goal.copy(), self.cfg.v_max_mm_s, self.cfg.a_max_mm_s2))
+            reason = safety.check_pose_in_space(self._goal, self.cfg, self.T_tcp_cam)
+            if reason:
+                return reason
+            out.commands.append(self._step_move(self._backend.tcp, self._goal))
             self.counters["commands.move"] += 1
             self._last_move, self._moving = self._goal.copy(), True
         return ""
 
+    def _step_move(self, start: FloatArray, goal: FloatArray) -> MoveCommand:
+        """A step move within the speed and the rotation limits: a move that turns a lot for its length goes
+        slower, so it turns at most ``w_max_deg_s`` (a UR linear move has one speed for the whole move)."""
+        lim = self.limits
+        dist, ang = pose_delta(start, goal)
+        speed, accel = lim.v_max, lim.a_max
+        if ang > 1e-9:
+            speed = min(speed, dist * lim.w_max / ang)
+            accel = min(accel, dist * lim.alpha_max / ang)
+        speed, accel = max(speed, 1e-3), max(accel, 1e-3)
+        duration = max(trapezoid_time(dist, speed, accel), trapezoid_time(ang, lim.w_max, lim.alpha_max))
+        assert self._last_tick_ns is not None
+        self._step = StepMove(start.copy(), goal.copy(), self._last_tick_ns, duration)
+        return MoveCommand(goal.copy(), speed, accel, lim.w_max, lim.alpha_max)
+
     def _moved_enough(self, a: FloatArray, b: FloatArray) -> bool:
         dist, ang = pose_delta(a, b)
         return dist > self.cfg.step_min_mm or math.degrees(ang) > self.cfg.step_min_deg
-
-    def _in_workspace(self, tcp: FloatArray) -> bool:
-        lo, hi = self.cfg.workspace_min_mm, self.cfg.workspace_max_mm
-        return in_box(tcp[:3, 3], lo, hi) and in_box((tcp @ self.T_tcp_cam)[:3, 3], lo, hi)
 
     # ---- state report -------------------------------------------------------------------------
     def _state_due(self, now_ns: int, limit: str) -> bool:
@@ -319,7 +455,7 @@ class ArmNode:
             return "estop"
         if not backend.connected:
             return "disconnected"
-        if backend.limit:
+        if backend.limit or self._fault:
             return "stopped"
         if not self.enabled:
             return "disabled"
@@ -327,13 +463,13 @@ class ArmNode:
             return "idle"
         return "holding" if limit else "tracking"
 
-    def _state_msg(self, now_ns: int, backend: BackendState, limit: str) -> ArmState:
+    def _state_msg(self, wall_ns: int, backend: BackendState, limit: str) -> ArmState:
         camera = self._last_tcp @ self.T_tcp_cam
         err = gaze_error(self._eye, camera) if self._eye is not None else None
         self._state_seq += 1
         self.counters["published.arm/state"] += 1
         return ArmState(
-            header=Header(self._state_seq, now_ns, self.cfg.base_frame),
+            header=Header(self._state_seq, wall_ns, self.cfg.base_frame),
             mode=self._mode(backend, limit),
             tcp=pose_to_msg(self._last_tcp),
             target=pose_to_msg(self._goal) if self._goal is not None else None,
@@ -344,4 +480,7 @@ class ArmNode:
             distance_mm=err.distance_mm if err else None,
             error_deg=err.error_deg if err else None,
             rejected=self.rejected,
+            estop_ns=self._estop_ns,
+            command_id=self._command_id,
+            command_refused=self._command_refused,
         )

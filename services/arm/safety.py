@@ -6,12 +6,13 @@ Rule names are what ``ArmState.limit`` reports and what the node counts as ``rej
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 from schemas.eye import EyePose
 from services.arm.config import ArmConfig
-from services.arm.core import EyeInBase, FloatArray, in_box, is_finite_pose, pose_delta
+from services.arm.core import EyeInBase, FloatArray, axis_tilt, in_box, is_finite_pose, pose_delta
 
 NOT_ENABLED = "not_enabled"
 ESTOP = "estop"
@@ -24,6 +25,17 @@ DISTANCE = "distance"
 WORKSPACE = "workspace"
 JUMP = "jump"
 NO_ARM_STATE = "no_arm_state"
+STALE_STAMP = "stale_stamp"
+FUTURE_STAMP = "future_stamp"
+REPLAYED = "replayed"
+TARGET_RATE = "target_rate"
+ORIENTATION = "orientation"
+NOT_FOLLOWING = "not_following"
+# operator commands refused
+DUPLICATE_COMMAND = "duplicate_command"
+STALE_COMMAND = "stale_command"
+ENABLE_BEFORE_ESTOP = "enable_before_estop"
+ENABLE_WITHOUT_ID = "enable_without_id"
 
 
 def check_eye(eye: EyePose, cfg: ArmConfig) -> str:
@@ -47,20 +59,49 @@ def check_eye(eye: EyePose, cfg: ArmConfig) -> str:
     return ""
 
 
-def check_target(target: FloatArray, eye: EyeInBase, previous: FloatArray | None, cfg: ArmConfig,
-                 T_tcp_cam: FloatArray) -> str:
-    """A target TCP pose the arm may go to: finite, camera and TCP inside the workspace box,
-    and not a jump from the previously accepted target."""
-    if not is_finite_pose(target) or not bool(np.all(np.isfinite(eye.center))):
-        return INVALID
-    cam = target @ T_tcp_cam
-    for p in (target[:3, 3], cam[:3, 3]):
+def check_stamp(stamp_ns: int, wall_ns: int, cfg: ArmConfig) -> str:
+    """A pose's capture stamp against the robot PC's wall clock: not older than ``max_pose_age_ms`` and not
+    in the future, each give or take ``max_clock_skew_ms``."""
+    age_ms = (wall_ns - stamp_ns) / 1e6
+    if age_ms > cfg.max_pose_age_ms + cfg.max_clock_skew_ms:
+        return STALE_STAMP
+    if age_ms < -cfg.max_clock_skew_ms:
+        return FUTURE_STAMP
+    return ""
+
+
+def check_pose_in_space(tcp: FloatArray, cfg: ArmConfig, T_tcp_cam: FloatArray) -> str:
+    """A TCP pose (target or command): TCP and camera inside the workspace box, the camera's optical axis
+    within ``max_camera_tilt_deg`` of ``camera_axis_base``."""
+    cam = tcp @ T_tcp_cam
+    for p in (tcp[:3, 3], cam[:3, 3]):
         if not in_box(p, cfg.workspace_min_mm, cfg.workspace_max_mm):
             return WORKSPACE
+    if math.degrees(axis_tilt(cam, cfg.camera_axis_base)) > cfg.max_camera_tilt_deg:
+        return ORIENTATION
+    return ""
+
+
+def check_target(target: FloatArray, eye: EyeInBase, previous: FloatArray | None, cfg: ArmConfig,
+                 T_tcp_cam: FloatArray, recent: Sequence[tuple[int, FloatArray]] = (), now_ns: int = 0) -> str:
+    """A target TCP pose the arm may go to: finite, camera and TCP inside the workspace box, the camera's
+    orientation in bounds, not a jump from the previously accepted target, and not moving faster than the
+    target rate limits from any target accepted recently (``recent``: (monotonic ns, target))."""
+    if not is_finite_pose(target) or not bool(np.all(np.isfinite(eye.center))):
+        return INVALID
+    reason = check_pose_in_space(target, cfg, T_tcp_cam)
+    if reason:
+        return reason
     if previous is not None:
         dist, ang = pose_delta(previous, target)
         if dist > cfg.max_jump_mm or math.degrees(ang) > cfg.max_jump_deg:
             return JUMP
+    for t_ns, old in recent:
+        age_s = max(0.0, (now_ns - t_ns) / 1e9)
+        dist, ang = pose_delta(old, target)
+        if dist > cfg.max_jump_mm + cfg.max_target_speed_mm_s * age_s or \
+                math.degrees(ang) > cfg.max_jump_deg + cfg.max_target_rate_deg_s * age_s:
+            return TARGET_RATE
     return ""
 
 

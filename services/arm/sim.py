@@ -150,11 +150,14 @@ class SimUR5e:
         self.q_ref = q
         self.servo_calls += 1
 
-    def move(self, tcp: FloatArray, speed_mm_s: float, accel_mm_s2: float) -> None:
+    def move(self, tcp: FloatArray, speed_mm_s: float, accel_mm_s2: float, w_max_rad_s: float | None = None,
+             alpha_max_rad_s2: float | None = None) -> None:
         self._sync()
         self._check_can_move()
         self._solve(tcp)  # refuse an unreachable goal up front
         w, alpha = self.move_rot_limits
+        w = w if w_max_rad_s is None else min(w, w_max_rad_s)
+        alpha = alpha if alpha_max_rad_s2 is None else min(alpha, alpha_max_rad_s2)
         self._move = (at_rest(forward_kinematics(self.q_ref)), tcp.copy(), Limits(speed_mm_s, w, accel_mm_s2, alpha))
         self.move_calls += 1
 

@@ -267,7 +267,10 @@ class UrBackend:
         dt = 1.0 / self.cfg.control_rate_hz
         self._command(("servo", to_ur(tcp), dt, self.cfg.servo_lookahead_s, self.cfg.servo_gain))
 
-    def move(self, tcp: FloatArray, speed_mm_s: float, accel_mm_s2: float) -> None:
+    def move(self, tcp: FloatArray, speed_mm_s: float, accel_mm_s2: float, w_max_rad_s: float | None = None,
+             alpha_max_rad_s2: float | None = None) -> None:
+        """A linear move (moveL). It has one speed for the whole move, which the node has already lowered for a
+        move that turns a lot for its length, so the rotation limits need no separate argument."""
         self._command(("move", to_ur(tcp), speed_mm_s / 1000.0, accel_mm_s2 / 1000.0))
 
     def stop(self) -> None:

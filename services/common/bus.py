@@ -78,6 +78,9 @@ def tls_from_args(args: argparse.Namespace) -> TlsFiles | None:
 
 
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 1.5}
+#: the largest message a session accepts (zenoh's default is 1 GiB): a raw 4096x2048 bgr8 frame and its header
+#: fit; a peer cannot make a service buffer more than this for one message
+MAX_MESSAGE_BYTES = 32 << 20
 
 
 def zenoh_config(mode: str | None = None, connect: list[str] | None = None, listen: list[str] | None = None,
@@ -96,6 +99,7 @@ def zenoh_config(mode: str | None = None, connect: list[str] | None = None, list
         # a lost router is retried every 0.25-1 s (zenoh's default backs off to 4 s), so a
         # restarted router has the pipeline back within a few seconds
         conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     if connect:
@@ -187,7 +191,8 @@ class Received:
     topic: str
     payload: bytes
     encoding: str
-    arrival_ns: int
+    arrival_ns: int  # wall clock (time.time_ns): for trace stamps, compared with other machines' stamps
+    arrival_mono_ns: int = 0  # monotonic clock (time.monotonic_ns): for every timeout
 
 
 @dataclass
@@ -219,7 +224,8 @@ class Inbox:
 
     def callback(self, topic: str):  # type: ignore[no-untyped-def]
         def on_sample(sample: zenoh.Sample) -> None:
-            item = Received(topic, sample.payload.to_bytes(), str(sample.encoding), time.time_ns())
+            item = Received(topic, sample.payload.to_bytes(), str(sample.encoding), time.time_ns(),
+                            time.monotonic_ns())
             self.push(item)
 
         return on_sample

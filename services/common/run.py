@@ -33,6 +33,9 @@ from services.common.topics import Keys
 
 Outputs = list[tuple[str, Message]]
 
+#: the health counter in which a service reports how many days its TLS certificate has left
+TLS_DAYS_LEFT = "tls.cert_days_left"
+
 
 class Node(Protocol):
     counters: collections.Counter[str]
@@ -124,13 +127,15 @@ class Service:
                 total.setdefault(k, v)
         return dict(total)
 
-    def maybe_report_health(self, *extra: collections.Counter[str], force: bool = False) -> None:
+    def maybe_report_health(self, *extra: collections.Counter[str], force: bool = False,
+                            state: Literal["starting", "running", "degraded", "stopping"] = "running",
+                            detail: str = "") -> None:
         now = time.monotonic()
         if not force and now - self._last_health < self.health_period_s:
             return
         self._last_health = now
         h = Health(header=Header(seq=-1, stamp_ns=time.time_ns(), frame_id=self.name), service=self.name,
-                   counters=self.all_counters(*extra))
+                   counters=self.all_counters(*extra), state=state, detail=detail[:1000])
         payload, encoding = encode(h)
         self.session.put(self.keys.health(self.name), payload, encoding=zenoh.Encoding(encoding))
 
@@ -144,14 +149,26 @@ def _install_signals(stop: threading.Event, inbox: Inbox) -> None:
     signal.signal(signal.SIGTERM, on_signal)
 
 
+def cert_days_left(path: str) -> int | None:
+    """Whole days until a PEM certificate expires, or None if it cannot be read."""
+    import ssl
+
+    try:
+        info = ssl._ssl._test_decode_cert(path)  # type: ignore[attr-defined]  # the stdlib's own PEM reader
+        return int((ssl.cert_time_to_seconds(info["notAfter"]) - time.time()) // 86400)
+    except (OSError, ssl.SSLError, KeyError, ValueError):
+        return None
+
+
 @contextmanager
-def open_service(name: str, args: argparse.Namespace) -> Iterator[Service]:
+def open_service(name: str, args: argparse.Namespace, conf: zenoh.Config | None = None) -> Iterator[Service]:
     """Open the zenoh session (closed on exit, so no callback outlives the interpreter) and
-    declare ``irisnav/<cell>/alive/<name>``."""
+    declare ``irisnav/<cell>/alive/<name>``. ``conf``: a zenoh config to use instead of the one
+    the flags make."""
     name = getattr(args, "name", None) or name
     log = logging.getLogger(f"irisnav.{name}")
     keys = keys_from_args(args)
-    conf = config_from_args(args)
+    conf = config_from_args(args) if conf is None else conf
     stop = threading.Event()
     inbox = Inbox()
     _install_signals(stop, inbox)
@@ -162,6 +179,12 @@ def open_service(name: str, args: argparse.Namespace) -> Iterator[Service]:
     with session:
         svc = Service(name, session, keys, Publisher(session, keys), inbox, stop, log,
                       health_period_s=getattr(args, "health_period", 1.0))
+        cert = getattr(args, "tls_cert", None)
+        days = cert_days_left(cert) if cert else None
+        if days is not None:  # reported in every health report: irisnav status warns ahead of expiry
+            svc.counters[TLS_DAYS_LEFT] = days
+            if days < 30:
+                log.warning("the TLS certificate %s expires in %d days", cert, days)
         try:
             yield svc
         finally:

@@ -9,6 +9,7 @@ rerun+http://127.0.0.1:9876/proxy``. Open a recording: ``rerun run.rrd``. Replay
 from __future__ import annotations
 
 import argparse
+import logging
 import subprocess
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -19,11 +20,13 @@ import rerun as rr
 from services.common.errors import BadInput
 from services.common.run import open_service, service_main
 from services.common.stage import stage_parser, stage_settings
-from services.recorder.config import RecorderConfig, check_writable
+from services.recorder.config import RecorderConfig, check_writable, keep_aside
 from services.recorder.mcaplog import LogFileError, McapLog
 from services.recorder.recorder import Recorder
 from services.recorder.rerun_tool import start_server, stop_server
 from services.recorder.viewer import close_recording, open_recording
+
+log = logging.getLogger("irisnav.recorder")
 
 DEFAULT_PORT = 9876
 FLAGS = ("rrd", "mcap", "serve_port", "serve_bind", "viewer_url", "image_every", "jpeg_quality", "queue_mib")
@@ -59,6 +62,10 @@ def open_outputs(cfg: RecorderConfig) -> Iterator[Outputs]:
     mcap: McapLog | None = None
     rec: rr.RecordingStream | None = None
     try:
+        for path in (cfg.mcap, cfg.rrd):
+            kept = keep_aside(check_writable(path, "log file")) if path else None
+            if kept is not None:
+                log.warning("%s exists: kept as %s (a log is never overwritten)", path, kept)
         if cfg.mcap:
             try:
                 mcap = McapLog(check_writable(cfg.mcap, "mcap file"))
@@ -77,11 +84,15 @@ def open_outputs(cfg: RecorderConfig) -> Iterator[Outputs]:
             stop_server(server)
 
 
+#: exit status when the recording failed (systemd and ``irisnav up`` restart the recorder)
+EXIT_FAILED = 3
+
+
 def body(args: argparse.Namespace) -> int:
     cfg = stage_settings(RecorderConfig, args, "recorder", {k: getattr(args, k) for k in FLAGS})
     with open_outputs(cfg) as out, open_service("recorder", args) as svc:
-        Recorder(cfg, svc.keys, out.mcap, out.rec).run(svc)
-    return 0
+        ok = Recorder(cfg, svc.keys, out.mcap, out.rec).run(svc)
+    return 0 if ok else EXIT_FAILED
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from pathlib import Path
 
 import msgspec
@@ -61,6 +62,27 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} {v} must be > 0")
+
+
+def keep_aside(path: str | Path, now_s: float | None = None) -> Path | None:
+    """Never overwrite a log: an existing ``NAME.EXT`` is renamed ``NAME.<local time>[.<n>].EXT`` first (a
+    restarted recorder keeps the record of the run before it); returns the new name, or None if there was none.
+    The rename is a hard link that fails if the name is taken, then the old name is removed."""
+    p = Path(path)
+    if not p.exists():
+        return None
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(p.stat().st_mtime if now_s is None else now_s))
+    for n in range(1000):
+        dest = p.with_name(f"{p.stem}.{stamp}{'' if n == 0 else f'.{n}'}{p.suffix}")
+        try:
+            os.link(p, dest)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise BadInput(f"cannot keep the existing log {p} (renaming it to {dest}): {exc.strerror}") from None
+        p.unlink()
+        return dest
+    raise BadInput(f"cannot keep the existing log {p}: too many logs named {p.stem}.{stamp}.*")
 
 
 def check_writable(path: str, what: str) -> Path:

@@ -69,7 +69,10 @@ class McapLog:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         try:
-            self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            # "x": never overwrite a log (the recorder moves an old one aside first, config.keep_aside)
+            self._file: BinaryIO = open(self.path, "xb")  # noqa: SIM115 - closed in close()
+        except FileExistsError:
+            raise LogFileError(f"MCAP log {self.path} already exists: a log is never overwritten") from None
         except OSError as exc:
             raise LogFileError(f"cannot write MCAP log {self.path}: {exc.strerror}") from None
         self._writer = Writer(self._file, compression=CompressionType.NONE, use_chunking=False)

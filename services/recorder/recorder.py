@@ -95,6 +95,7 @@ class Recorder:
         self._tap_closed = threading.Event()
         self._writer_done = threading.Event()
         self._last_flush = time.monotonic()
+        self.failure = ""  # why the recording failed (the writer thread died, the MCAP log gave up)
 
     # -- zenoh callback ------------------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -106,10 +107,18 @@ class Recorder:
             while True:
                 item = self.tap.get(timeout=0.1)
                 if item is not None:
-                    self._record(item)
+                    try:
+                        self._record(item)
+                    except Exception as exc:  # one message must not end the recording: count it, say it once
+                        self.counters["rejected.writer_error"] += 1
+                        if self.counters["rejected.writer_error"] == 1:
+                            log.exception("cannot record a message on %s (%s): %s", item.key, item.encoding, exc)
                 elif self._tap_closed.is_set():
                     break
                 self._maybe_flush()
+        except Exception as exc:  # the thread ends here; run() sees the failure and stops the recorder
+            self.failure = f"the MCAP writer thread died: {type(exc).__name__}: {exc}"
+            log.critical("%s", self.failure, exc_info=True)
         finally:
             self._writer_done.set()
             self._mcap_call(lambda m: m.close())
@@ -123,6 +132,7 @@ class Recorder:
             call(self.mcap)
         except LogFileError as exc:
             self.counters["mcap.failed"] += 1
+            self.failure = f"{exc}; the MCAP log stopped"
             log.error("%s; the MCAP log stops here", exc)
             self.mcap = None
 
@@ -208,8 +218,10 @@ class Recorder:
         rerun_side = collections.Counter({f"rerun.{k}": v for k, v in self.inbox.counters.items()})
         return (self.counters, self.tap.counters, self.node.counters, rerun_side)
 
-    def run(self, svc: Service) -> None:
-        """Record until ``svc.stop``; then drain: every message received is written before exit."""
+    def run(self, svc: Service) -> bool:
+        """Record until ``svc.stop``, then drain: every message received is written before exit. If the writer
+        thread dies or the log fails, report the recorder degraded and stop (False): the supervisor (systemd,
+        ``irisnav up``) restarts it, and the new one keeps the old log (a log is never overwritten)."""
         sub = svc.session.declare_subscriber(self.keys.everything(), self.on_sample)
         svc.ready()
         threads = [threading.Thread(target=self.write_loop, name="mcap-writer", daemon=True)]
@@ -222,13 +234,22 @@ class Recorder:
                      self.config.viewer_url or "-")
         svc.maybe_report_health(*self.all_counters(), force=True)
         while not svc.stop.wait(min(0.2, svc.health_period_s)):
+            if self.failure or not threads[0].is_alive():
+                self.failure = self.failure or "the MCAP writer thread stopped"
+                svc.log.error("recording failed: %s; stopping so that the recorder is restarted", self.failure)
+                svc.maybe_report_health(*self.all_counters(), force=True, state="degraded", detail=self.failure)
+                break
             svc.maybe_report_health(*self.all_counters())
         sub.undeclare()
         self._tap_closed.set()
         for t in threads:
             t.join()
-        svc.maybe_report_health(*self.all_counters(), force=True)
+        if self.failure:
+            svc.maybe_report_health(*self.all_counters(), force=True, state="degraded", detail=self.failure)
+        else:
+            svc.maybe_report_health(*self.all_counters(), force=True)
         for c in self.all_counters():
             svc.counters.update(c)
         if self.config.mcap:
             svc.log.info("recorded %d messages to %s", self.counters["mcap.written"], self.config.mcap)
+        return not self.failure

@@ -1,24 +1,30 @@
-"""``irisnav replay LOG.mcap [--keys GLOB]... [--speed X | --as-fast-as-possible] [--remap-cell CELL]
-[--ack TOPIC]``: publish a recorded log on Zenoh again, each message's exact bytes with its
-original key and encoding.
+"""``irisnav replay LOG.mcap [--keys GLOB]... [--speed X | --as-fast-as-possible]
+[--remap-cell CELL | --into-recorded-cell] [--include-arm] [--ack TOPIC]``: publish a recorded log on Zenoh
+again, each message's exact bytes with its original encoding.
+
+A replay never drives a live system by default: it publishes into its own cell (``replay``) unless
+``--remap-cell CELL`` or ``--into-recorded-cell`` says otherwise, and it publishes no ``arm/*`` key
+unless ``--include-arm`` (arm state and targets; a recorded ``arm/enable`` is never replayed).
 
 Timing follows the recorder's receive times (the original publish timing), scaled by ``--speed``.
 ``--keys`` selects keys by glob, matched against the whole key or its end: ``image`` and
 ``'irisnav/*/*/image'`` both select every camera's frames; give it more than once for more keys.
-Messages go to their recorded cell, or to ``--remap-cell``; liveliness and acks are in that cell.
+Messages go to the cell ``replay``, to ``--remap-cell``, or with ``--into-recorded-cell`` to their recorded
+cell; liveliness and acks are in that cell.
 Before the first message, replay waits until every selected key has a subscriber (``--wait-match``).
 ``--ack eye`` runs in lockstep: after each frame of ``--camera`` it waits until the pipeline's eye
 pose for that frame (or a later one) comes back, so fresh stages skip nothing.
 
 Replay the camera of a session through new detect/fit/pose processes::
 
-    irisnav replay run.mcap --keys image --keys camera_info --ack eye
+    irisnav replay run.mcap --keys image --keys camera_info --ack eye --into-recorded-cell
 """
 
 from __future__ import annotations
 
 import argparse
 import fnmatch
+import logging
 import time
 from collections.abc import Sequence
 
@@ -31,6 +37,9 @@ from services.common.run import Service, open_service, service_main
 from services.common.topics import CAMERA_TOPICS, ROOT, check_name
 from services.recorder.mcaplog import LogFileError, LoggedMessage, LogReader, log_info
 
+#: the cell a replay publishes into unless told otherwise
+REPLAY_CELL = "replay"
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="irisnav replay", description=__doc__,
@@ -41,7 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
     timing = p.add_mutually_exclusive_group()
     timing.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default 1: real time)")
     timing.add_argument("--as-fast-as-possible", dest="afap", action="store_true", help="no pacing at all")
-    p.add_argument("--remap-cell", metavar="CELL", help="publish into this cell instead of the recorded one")
+    cell = p.add_mutually_exclusive_group()
+    cell.add_argument("--remap-cell", metavar="CELL",
+                      help=f"publish into this cell (default: {REPLAY_CELL!r}, never the recorded one)")
+    cell.add_argument("--into-recorded-cell", dest="into_recorded", action="store_true",
+                      help="publish into the recorded cell (where a live system may be listening)")
+    p.add_argument("--include-arm", dest="include_arm", action="store_true",
+                   help="also replay arm/state and arm/target (arm/enable never is)")
     p.add_argument("--ack", choices=[t for t in CAMERA_TOPICS if t not in ("image", "camera_info")],
                    help="lockstep: after each frame wait for this topic to carry its seq")
     p.add_argument("--ack-timeout", dest="ack_timeout_s", type=float, default=5.0, help="seconds to wait for an ack")
@@ -55,6 +70,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def key_selected(key: str, patterns: Sequence[str]) -> bool:
     return not patterns or any(fnmatch.fnmatchcase(key, p) or fnmatch.fnmatchcase(key, f"*/{p}") for p in patterns)
+
+
+def arm_key(key: str) -> str | None:
+    """``arm/enable`` etc. for an ``irisnav/<cell>/arm/...`` key, else None."""
+    parts = key.split("/")
+    return "/".join(parts[2:]) if len(parts) >= 4 and parts[0] == ROOT and parts[2] == "arm" else None
+
+
+def replayable(key: str, include_arm: bool) -> bool:
+    """A recorded operator command is never replayed; arm state and targets only when asked for."""
+    arm = arm_key(key)
+    return arm is None or (include_arm and arm != "arm/enable")
 
 
 def split_cell(key: str) -> tuple[str, str]:
@@ -142,11 +169,19 @@ def body(args: argparse.Namespace) -> int:
         reader = LogReader(info.path)
     except LogFileError as exc:
         raise BadInput(str(exc)) from None
-    keys = sorted({c.key for c in info.channels if key_selected(c.key, args.keys)})
+    selected = {c.key for c in info.channels if key_selected(c.key, args.keys)}
+    keys = sorted(k for k in selected if replayable(k, args.include_arm))
+    if selected - set(keys):
+        logging.getLogger("irisnav.replay").warning(
+            "not replaying %s (%s)", ", ".join(sorted(selected - set(keys))),
+            "arm/enable is never replayed" if args.include_arm else "arm keys need --include-arm")
     if not keys:
-        raise BadInput(f"no key in {args.log} matches --keys {' '.join(args.keys)}; it has "
+        raise BadInput(f"no key in {args.log} matches --keys {' '.join(args.keys)}"
+                       + (" (arm keys need --include-arm)" if selected else "") + "; it has "
                        + ", ".join(sorted(info.counts())))
     cells = {split_cell(k)[0] for k in keys}
+    if args.remap_cell is None and not args.into_recorded:
+        args.remap_cell = REPLAY_CELL
     if args.remap_cell is None and len(cells) > 1:
         raise BadInput(f"{args.log} holds several cells ({', '.join(sorted(cells))}); select one with --keys")
     recorded = cells.pop() if len(cells) == 1 else ""
