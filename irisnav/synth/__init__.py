@@ -6,6 +6,7 @@
   ``scene.render(i)`` the frame;
 - :func:`write_scene`: ``SCENE.mp4``, ``SCENE.camera.yaml``, ``SCENE.truth.jsonl`` (``irisnav render``);
 - :func:`random_training_sample`: domain-randomized detector training images with iris/sclera boxes.
+- :mod:`irisnav.synth.domains`: the surgical-microscope and mono NIR looks (scenes ``surgery1080``, ``nir384``).
 """
 
 from irisnav.synth.appearance import Appearance, Bar, Disc, Lids, Light, Look, ShadowBand, Textures, ideal_appearance

@@ -37,6 +37,9 @@ BACKDROP_COLORS: dict[str, Color] = {
 }
 
 BACKDROP_KINDS = ("drape", "skin", "plain", "clutter")
+#: backdrops outside the classic randomization: ``surgical`` is a microscope view's plastic/paper drape sheets with
+#: folds and sheen (light purple, blue or grey)
+EXTRA_BACKDROP_KINDS = ("surgical",)
 
 IRIS_EXTENT = 1.1  # the iris map spans +-1.1 iris radii
 SCLERA_EXTENT = 2.0  # the sclera map spans +-2 in stereographic coordinates (127 degrees from the gaze pole)
@@ -56,11 +59,19 @@ class Look:
     vein_strength: float = 0.4
     backdrop: str = "drape"
     backdrop_color: Color = BACKDROP_COLORS["drape_blue"]
+    vein_color: Color = (80.0, 80.0, 180.0)
+    vessel_branches: int = 0  # branching vessel trees over the whole sclera, up to the limbus (surgical eyes)
+    vessel_strength: float = 0.8  # opacity of those vessels
+    sclera_blotch: float = 0.0  # patchy redness (0 = none, 1 = patches of the vessel colour)
 
     def __post_init__(self) -> None:
-        if self.backdrop not in BACKDROP_KINDS:
-            raise SynthError(f"Look.backdrop must be one of {BACKDROP_KINDS}, got {self.backdrop!r}")
-        for name in ("iris_color", "sclera_color", "backdrop_color"):
+        kinds = BACKDROP_KINDS + EXTRA_BACKDROP_KINDS
+        if self.backdrop not in kinds:
+            raise SynthError(f"Look.backdrop must be one of {kinds}, got {self.backdrop!r}")
+        if self.vessel_branches < 0 or not (0.0 <= self.sclera_blotch <= 1.0) or not (
+                0.0 <= self.vessel_strength <= 1.0):
+            raise SynthError("Look.vessel_branches must be >= 0, sclera_blotch and vessel_strength in [0, 1]")
+        for name in ("iris_color", "sclera_color", "backdrop_color", "vein_color"):
             _check_color(f"Look.{name}", getattr(self, name))
 
 
@@ -90,8 +101,11 @@ class Light:
     intensity: float = 0.65
     specular: float = 220.0  # peak brightness added by its corneal reflection (0 = none)
     spec_width: float = 0.03  # angular width of the reflection lobe (rad); larger = bigger, softer highlight
+    ring_deg: float = 0.0  # > 0: a ring light, its reflection lobe a ring this far (deg) around ``direction``
 
     def __post_init__(self) -> None:
+        if not (0.0 <= self.ring_deg < 90.0):
+            raise SynthError(f"Light.ring_deg must be in [0, 90), got {self.ring_deg}")
         d = np.asarray(self.direction, dtype=np.float64)
         if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
             raise SynthError(f"Light.direction must be a non-zero 3-vector, got {self.direction!r}")
@@ -139,10 +153,14 @@ class Bar:
     half_width_px: float
     color: Color = (45.0, 45.0, 50.0)
     shine: float = 60.0
+    taper: float = 0.0  # the half width shrinks linearly to ``(1 - taper) * half_width_px`` at ``p1_px`` (a tip)
+    grain: float = 0.0  # relative strength of a fibrous brightness texture (cotton, paper; 0 = smooth metal)
+    opacity: float = 1.0  # < 1: a translucent sheet (a plastic drape flap)
 
     def __post_init__(self) -> None:
-        if self.half_width_px <= 0:
-            raise SynthError(f"Bar.half_width_px must be > 0, got {self.half_width_px}")
+        if self.half_width_px <= 0 or not (0.0 <= self.taper < 1.0) or self.grain < 0 or not (
+                0.0 < self.opacity <= 1.0):
+            raise SynthError(f"Bar needs half_width_px > 0, 0 <= taper < 1, grain >= 0, 0 < opacity <= 1: {self}")
         _check_color("Bar.color", self.color)
 
 
@@ -182,6 +200,7 @@ class Appearance:
     lights: tuple[Light, ...] = (Light(),)
     level: float = 1.0  # global exposure gain
     vignetting: float = 0.15  # darkening at the image corners
+    vignetting_exponent: float = 1.0  # falloff ``1 - vignetting * r2 ** exponent`` (r2: squared corner radius)
     shadows: tuple[ShadowBand, ...] = ()
     lids: Lids | None = None
     backdrop_depth_mm: float = 12.0  # backdrop plane this far behind the eyeball centre (head z)
@@ -204,6 +223,8 @@ class Appearance:
             raise SynthError(f"Appearance.jpeg_quality must be in 1..100, got {self.jpeg_quality}")
         if not (0.0 <= self.contact_shadow <= 1.0) or not (0.0 <= self.vignetting <= 1.0):
             raise SynthError("Appearance.contact_shadow and vignetting must be in [0, 1]")
+        if self.vignetting_exponent <= 0:
+            raise SynthError(f"Appearance.vignetting_exponent must be > 0, got {self.vignetting_exponent}")
         _check_color("Appearance.pupil_color", self.pupil_color)
 
 

@@ -108,6 +108,8 @@ def illumination(camera: Intrinsics, app: Appearance, xs: F64, ys: F64) -> F32:
     y = ys.astype(np.float32)[:, None]
     w2, h2 = (camera.width - 1) / 2.0, (camera.height - 1) / 2.0
     r2 = ((x - w2) ** 2 + (y - h2) ** 2) / np.float32(w2 * w2 + h2 * h2 + 1e-9)
+    if app.vignetting_exponent != 1.0:
+        r2 = r2 ** np.float32(app.vignetting_exponent)
     L = np.float32(app.level) * (1.0 - np.float32(app.vignetting) * r2)
     for band in app.shadows:
         a = math.radians(band.angle_deg)
@@ -127,6 +129,14 @@ def _light_dirs(app: Appearance) -> list[tuple[F64, float, float, float]]:
         d = np.asarray(light.direction, dtype=np.float64)
         out.append((d / np.linalg.norm(d), light.intensity, light.specular, light.spec_width))
     return out
+
+
+def _ring_lobe(rv: F32, amplitude: float, width: float, ring_deg: float) -> F32:
+    """A ring light's reflection: a lobe around the cone at ``ring_deg`` from the light's direction (``rv`` is the
+    cosine between the mirrored view ray and that direction)."""
+    theta = np.arccos(np.clip(rv, -1.0, 1.0))
+    z = (theta - np.float32(math.radians(ring_deg))) * np.float32(1.0 / width)
+    return np.asarray(np.float32(amplitude) * np.exp(np.float32(-0.5) * z * z), dtype=np.float32)
 
 
 # ---------------------------------------------------------------------------------------------------- backdrop
@@ -313,13 +323,16 @@ def shade_eye(camera: Intrinsics, ec: EyeInCamera, app: Appearance, box: PixelBo
     spec = np.zeros(shape, np.float32)
     n = ec.normal
     iris_diffuse = app.ambient
-    for d, inten, s_amp, s_w in _light_dirs(app):
+    for light, (d, inten, s_amp, s_w) in zip(app.lights, _light_dirs(app), strict=True):
         ndl = N[0] * np.float32(d[0]) + N[1] * np.float32(d[1]) + N[2] * np.float32(d[2])
         diffuse += np.float32(inten) * np.maximum(ndl, 0.0)
         iris_diffuse += inten * (0.5 + 0.5 * max(float(n @ d), 0.0))
         if s_amp > 0:
             rv = 2.0 * ndl * ndv - (view[0] * np.float32(d[0]) + view[1] * np.float32(d[1]) + vz * np.float32(d[2]))
-            spec += np.float32(s_amp) * np.exp((rv - 1.0) * np.float32(1.0 / (s_w * s_w)))
+            if light.ring_deg > 0:
+                spec += _ring_lobe(rv, s_amp, s_w, light.ring_deg)
+            else:
+                spec += np.float32(s_amp) * np.exp((rv - 1.0) * np.float32(1.0 / (s_w * s_w)))
     color *= diffuse[..., None]
 
     iris_alpha = np.zeros(shape, np.float32)
@@ -419,17 +432,32 @@ def draw_distractor(img: F32, camera: Intrinsics, app: Appearance, item: Disc | 
     t = np.clip(((X - p0[0]) * sx + (Y - p0[1]) * sy) / seg2, 0.0, 1.0) if seg2 > 0 else np.zeros_like(X)
     qx, qy = X - (p0[0] + t * sx), Y - (p0[1] + t * sy)
     dist = np.sqrt(qx * qx + qy * qy)
-    alpha = coverage(dist - r)
+    rr: F64 | float = r
+    if isinstance(item, Bar) and item.taper > 0:  # a tip: the half width shrinks along the bar
+        rr = r * (1.0 - item.taper * t)
+    alpha = coverage(dist - rr)
     base = np.asarray(item.color, np.float32)
     if isinstance(item, Bar):
-        shine = np.float32(item.shine) * np.exp(-((dist / r - 0.35) / 0.25) ** 2).astype(np.float32)
+        shine = np.float32(item.shine) * np.exp(-((dist / rr - 0.35) / 0.25) ** 2).astype(np.float32)
         col = base + shine[..., None]
+        if item.grain > 0:
+            col = col * _grain(X, Y, item.grain)[..., None]
+        if item.opacity < 1.0:
+            alpha = alpha * np.float32(item.opacity)
     else:
         col = base * (1.0 - 0.25 * (dist / r) ** 2).astype(np.float32)[..., None]
     L = illumination(camera, app, xs, ys)
     col = col * L[..., None] * _gain(app)
     region = img[y0:y1, x0:x1]
     region += alpha[..., None] * (col - region)
+
+
+def _grain(X: F64, Y: F64, strength: float) -> F32:
+    """A deterministic fibrous brightness factor ``1 + strength * noise`` (cotton, paper) at pixels ``X, Y``."""
+    h = np.sin(X * 12.9898 + Y * 78.233) * 43758.5453
+    white = (h - np.floor(h) - 0.5).astype(np.float32)
+    fibres = np.asarray(cv2.GaussianBlur(white, (0, 0), 1.2), dtype=np.float32) * np.float32(5.0)
+    return np.asarray(1.0 + np.float32(strength) * fibres, dtype=np.float32)
 
 
 # --------------------------------------------------------------------------------------------------- the sensor

@@ -37,6 +37,16 @@ from irisnav.synth.appearance import (
     ShadowBand,
     Textures,
 )
+from irisnav.synth.domains import (
+    drape_flap,
+    instrument,
+    microscope_appearance,
+    microscope_look,
+    nir_appearance,
+    nir_look,
+    speculum_wires,
+    swab,
+)
 from irisnav.synth.errors import SynthError
 from irisnav.synth.model import (
     DEFAULT_EYEBALL_RADIUS_MM,
@@ -351,6 +361,84 @@ def _lidsoff1080() -> Scene:
                  figure_eight(LIDS_CENTER, 30.0, 12.0), look, _lids_shadow, seed=1086)
 
 
+# ------------------------------------------------------------------------------------------- other domains
+# The surgical microscope and mono NIR eye cameras (irisnav.synth.domains): what the detector meets on real data.
+
+SURGERY_CENTER = np.array([6.0, -4.0, 51.0 + LIMBUS_DEPTH_MM])  # iris ~324 px (30 % of 1080) across at fx 1400
+SURGERY_PUPIL_MM = 0.65 * DEFAULT_IRIS_RADIUS_MM  # dilated
+
+
+def _surgery_appearance(seed: int, look: Look) -> Callable[[Textures, float, Intrinsics], Appearance]:
+    """The microscope look with fixed props around the (nearly still) iris: a drape flap over the top of the limbus,
+    the speculum, a swab below the iris and a knife at the limbus, whose tips wobble a little."""
+
+    def appearance(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+        uv = camera.project(SURGERY_CENTER[None, :] - np.array([[0.0, 0.0, LIMBUS_DEPTH_MM]]))[0]
+        c = (float(uv[0]), float(uv[1]))
+        r_px = camera.fx * DEFAULT_IRIS_RADIUS_MM / 51.0
+        scale = float(min(camera.width, camera.height))
+        rng = np.random.default_rng([seed, 1])
+        wobble = 0.04 * r_px * math.sin(2.0 * math.pi * t)
+        flap = drape_flap(np.random.default_rng([seed, 2]), c, r_px, look, angle=-1.65, edge=0.55)
+        props = (flap, *speculum_wires(np.random.default_rng([seed, 3]), c, r_px, 0.0, scale),
+                 *swab(np.random.default_rng([seed, 4]), (c[0] - 0.3 * r_px, c[1] + 1.45 * r_px + wobble), 2.6, scale),
+                 *instrument(np.random.default_rng([seed, 5]), (c[0] + 0.75 * r_px + wobble, c[1] + 0.8 * r_px), 0.35,
+                             scale))
+        app = microscope_appearance(textures, rng, props, lids=Lids(half_width_deg=62.0, upper_deg=40.0,
+                                                                     lower_deg=48.0, tilt_deg=-6.0,
+                                                                     lash_darkening=0.3, shadow=0.3))
+        return replace(app, level=1.12, noise_sigma=2.0, jpeg_quality=None)
+
+    return appearance
+
+
+def _surgery1080() -> Scene:
+    seed = 1087
+
+    def gaze(t: float) -> F64:  # looking up a little, a slow small drift (the eye barely moves under surgery)
+        base = rotation_between(FACING, -SURGERY_CENTER / np.linalg.norm(SURGERY_CENTER))
+        return base @ rot_x(12.0 + 1.5 * math.sin(4.0 * math.pi * t)) @ rot_y(3.0 * math.sin(2.0 * math.pi * t)) \
+            @ FACING
+
+    look = microscope_look(np.random.default_rng([seed, 0]))
+    return Scene("surgery1080", "1920x1080 surgical microscope view: dilated pupil, red vessel-rich sclera inside a "
+                 "speculum, drape, swab and knife over the limbus, ring and spot reflections, vignetting; iris ~30 "
+                 "% of the frame height, slow small eye motion", camera_for(1920, 1080),
+                 tuple(SURGERY_CENTER.tolist()), gaze,  # type: ignore[arg-type]
+                 look, _surgery_appearance(seed, look), seed=seed,
+                 pupil_radius_mm=lambda t: SURGERY_PUPIL_MM + 0.1 * math.sin(2.0 * math.pi * t))
+
+
+NIR_CENTER = np.array([3.0, -2.0, 34.0 + LIMBUS_DEPTH_MM])  # iris ~100 px across at fx 280
+
+
+def _nir_appearance(seed: int) -> Callable[[Textures, float, Intrinsics], Appearance]:
+    lids = Lids(half_width_deg=52.0, upper_deg=22.0, lower_deg=24.0, tilt_deg=6.0, lash_darkening=0.75, shadow=0.35)
+    lights = tuple(Light(direction=d, intensity=0.12, specular=255.0, spec_width=0.02)
+                   for d in ((0.25, 0.15, -1.0), (-0.2, 0.2, -1.0), (0.05, -0.25, -1.0)))
+
+    def appearance(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+        app = nir_appearance(textures, np.random.default_rng([seed, 1]), lids=lids, lights=lights)
+        return replace(app, level=0.95 + 0.05 * math.sin(2.0 * math.pi * t), blur_sigma_px=0.6, noise_sigma=3.0,
+                       shot_noise=0.1, jpeg_quality=None)
+
+    return appearance
+
+
+def _nir384() -> Scene:
+    seed = 384
+    base = rotation_between(FACING, -NIR_CENTER / np.linalg.norm(NIR_CENTER)) @ rot_y(12.0) @ rot_x(-8.0)
+
+    def gaze(t: float) -> F64:  # an eye camera below and beside the eye: off-axis, the eye looking around
+        return base @ rot_y(14.0 * math.sin(2.0 * math.pi * t)) @ rot_x(8.0 * math.sin(4.0 * math.pi * t)) @ FACING
+
+    return Scene("nir384", "384x288 mono NIR eye camera: grey textured iris brighter than in visible light, dark "
+                 "pupil, weak sclera contrast, bright skin, dark lashes, LED glints, off-axis view, eyelids over the "
+                 "limbus", camera_for(384, 288), tuple(NIR_CENTER.tolist()), gaze,  # type: ignore[arg-type]
+                 nir_look(np.random.default_rng([seed, 0])), _nir_appearance(seed), seed=seed,
+                 pupil_radius_mm=lambda t: 2.6 + 0.4 * math.sin(2.0 * math.pi * t))
+
+
 # ------------------------------------------------------------------------------------- closed-loop arm scenarios
 
 ARM_FPS = 20.0
@@ -544,6 +632,8 @@ SCENES: dict[str, Callable[[], Scene]] = {
     "far1080": _far1080,
     "glare720": _glare720,
     "lidsoff1080": _lidsoff1080,
+    "surgery1080": _surgery1080,
+    "nir384": _nir384,
     "arm640steps": lambda: _arm640steps().scene,
     "arm640short": lambda: _arm640short().scene,
     "arm640sweep": lambda: _arm640sweep().scene,

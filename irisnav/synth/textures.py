@@ -103,12 +103,87 @@ def sclera_texture(look: Look, rng: np.random.Generator, detail: float = 1.0) ->
     vein_alpha = cv2.GaussianBlur(veins, (0, 0), 0.8).astype(np.float32)
     vein_alpha *= np.float32(look.vein_strength / 255.0) * smoothstep(0.268, 0.521, rs)  # theta 30 -> 55 degrees
     base = np.asarray(look.sclera_color, dtype=np.float32)
-    vein_color = np.array([80.0, 80.0, 180.0], np.float32)
+    vein_color = np.asarray(look.vein_color, np.float32)
+    if look.vessel_branches > 0:
+        vessels = vessel_tree_alpha(look, rng, n) * smoothstep(0.25, 0.3, rs)  # up to the limbus (theta ~ 29 deg)
+        vein_alpha = np.maximum(vein_alpha, vessels)
+    if look.sclera_blotch > 0:
+        blotch = smoothstep(0.2, 1.6, smooth_noise(rng, n, n, (7, 7), False) + 0.6 * smooth_noise(rng, n, n, (25, 25),
+                                                                                                     False))
+        vein_alpha = np.maximum(vein_alpha, np.float32(look.sclera_blotch) * blotch)
     keep = lum * (1.0 - vein_alpha)
     color = np.empty((n, n, 3), np.float32)
     for ch, tint in enumerate((-18.0, -6.0, 0.0)):
         color[..., ch] = keep * (base[ch] + np.float32(tint) * yellow) + vein_alpha * vein_color[ch]
     return np.clip(color, 2.0, 255.0, out=color)
+
+
+def vessel_tree_alpha(look: Look, rng: np.random.Generator, n: int) -> F32:
+    """Opacity (0..1) of ``look.vessel_branches`` branching vessel trees on the ``n`` x ``n`` stereographic sclera map:
+    each a thicker trunk from far back towards the limbus, splitting twice into thinner, wiggly twigs. Every
+    level of branches is grown at once (random walks in degrees on the eyeball, stopping at the limbus)."""
+    canvas = np.zeros((n, n), np.uint8)
+    scale = (n - 1) / (2.0 * SCLERA_EXTENT)
+    m = look.vessel_branches
+    th0, om0 = rng.uniform(38.0, 95.0, m), rng.uniform(0.0, 2.0 * math.pi, m)
+    h0, steps = rng.normal(0.0, 0.4, m), rng.integers(15, 45, m)
+    for depth in range(3):
+        m = th0.size
+        if m == 0:
+            break
+        S = int(steps.max())
+        heading = h0[:, None] + np.cumsum(rng.normal(0.0, 0.35, (m, S)), axis=1)
+        step = rng.uniform(0.8, 2.0, (m, S))  # degrees on the eyeball
+        th = th0[:, None] - np.concatenate([np.zeros((m, 1)), np.cumsum(step * np.cos(heading), axis=1)[:, :-1]],
+                                           axis=1)
+        turn = np.radians(step * np.sin(heading)) / np.maximum(np.sin(np.radians(th)), 0.2)
+        om = om0[:, None] + np.concatenate([np.zeros((m, 1)), np.cumsum(turn, axis=1)[:, :-1]], axis=1)
+        valid = np.cumprod(th >= 30.0, axis=1).astype(bool) & (np.arange(S)[None, :] < steps[:, None])
+        r = np.tan(np.radians(th) / 2.0)
+        pts = np.round((np.stack([r * np.cos(om), r * np.sin(om)], axis=2) + SCLERA_EXTENT) * scale * 16)
+        pts = pts.astype(np.int32)
+        counts = valid.sum(axis=1)
+        polys = [pts[i, : counts[i]].reshape(-1, 1, 2) for i in range(m) if counts[i] >= 2]
+        if polys:
+            cv2.polylines(canvas, polys, False, (255, 200, 150)[depth], max(1, round(n / 500)) if depth == 0 else 1,
+                          cv2.LINE_AA, shift=4)
+        fork = valid & (rng.random((m, S)) < 0.12)
+        bi, bk = np.nonzero(fork)
+        side = np.where(rng.random(bi.size) < 0.5, 1.0, -1.0)
+        th0, om0 = th[bi, bk], om[bi, bk]
+        h0 = heading[bi, bk] + side * rng.uniform(0.5, 1.3, bi.size)
+        steps = rng.integers(4, 14, bi.size)
+    alpha = cv2.GaussianBlur(canvas, (0, 0), 0.7).astype(np.float32) / np.float32(255.0)
+    return np.asarray(alpha * np.float32(look.vessel_strength), dtype=np.float32)
+
+
+def surgical_drape_texture(base: NDArray[np.float32], rng: np.random.Generator, n_full: int) -> F32:
+    """Plastic/paper drape sheets seen through a microscope: two or three sheets of slightly different tints
+    (overlapping with bright edges), long soft folds with a highlight and a shadow each, and a little sheen.
+    (Drawn at half resolution and enlarged: the drape is out of focus anyway.)"""
+    n = max(32, n_full // 2)
+    yy, xx = (np.mgrid[0:n, 0:n].astype(np.float32) / np.float32(n - 1))
+    img = np.empty((n, n, 3), np.float32)
+    img[:] = base
+    warp = 0.04 * smooth_noise(rng, n, n, (4, 4), False)
+    edges = np.zeros((n, n), np.float32)
+    for _ in range(int(rng.integers(1, 4))):
+        a = rng.uniform(0.0, 2.0 * math.pi)
+        s = (xx - 0.5) * math.cos(a) + (yy - 0.5) * math.sin(a) - rng.uniform(-0.35, 0.35) + warp
+        m = smoothstep(-0.004, 0.004, s)
+        tint = (base * rng.uniform(0.75, 1.2, 3) + rng.uniform(-20.0, 20.0)).astype(np.float32)
+        img += m[..., None] * (tint - img)
+        edges = np.maximum(edges, np.exp(-(s / 0.006) ** 2))
+    lum = 1.0 + 0.1 * smooth_noise(rng, n, n, (5, 5), False) + 0.025 * smooth_noise(rng, n, n, (60, 60), False)
+    for _ in range(int(rng.integers(4, 11))):
+        a = rng.uniform(0.0, math.pi)
+        s = (xx - 0.5) * math.cos(a) + (yy - 0.5) * math.sin(a) - rng.uniform(-0.6, 0.6) + 2.0 * warp
+        w = rng.uniform(0.006, 0.04)
+        ridge, shade = rng.uniform(0.1, 0.45), rng.uniform(0.1, 0.35)
+        lum += ridge * np.exp(-(s / w) ** 2) - shade * np.exp(-((s - 1.8 * w) / w) ** 2)
+    lum += 0.5 * edges
+    out = cv2.resize(np.clip(img * lum[..., None], 2.0, 255.0), (n_full, n_full), interpolation=cv2.INTER_LINEAR)
+    return np.asarray(out, dtype=np.float32)
 
 
 def backdrop_texture(look: Look, rng: np.random.Generator, detail: float = 1.0) -> F32:
@@ -138,6 +213,8 @@ def backdrop_texture(look: Look, rng: np.random.Generator, detail: float = 1.0) 
         lum = (1.0 + 0.08 * low + 0.05 * mid + 0.03 * fine) * (1.0 - 0.18 * wr)
     elif look.backdrop == "plain":
         lum = 1.0 + 0.05 * low + 0.02 * fine
+    elif look.backdrop == "surgical":
+        return surgical_drape_texture(base, rng, n)
     else:
         return clutter_texture(base, rng, n)
     return np.clip(base * lum[..., None], 2.0, 255.0).astype(np.float32)

@@ -6,6 +6,11 @@ the frame, or absent), the gaze and head roll, the eyelids (none, open, or cover
 colour (dark brown to light blue), sclera tint, backdrop (drape, skin, plain, clutter), lights and highlights,
 shadow bands crossing the eye, look-alike dark discs and instrument-like bars, white balance, exposure, blur,
 noise, JPEG, and grey frames. Boxes are the renderer's exact visible iris and eye-region boxes.
+
+That classic randomization makes about half of the frames; :func:`random_eye_frame` mixes in two more domains
+(see :data:`DOMAIN_WEIGHTS`): the surgical microscope (:func:`random_surgical_frame`: an eye filling much of the
+view, dilated pupil, red vessel-rich sclera inside a speculum, drape sheets, swabs and instruments across the limbus,
+ring and spot reflections, vignetting, warm tint) and mono NIR eye and iris cameras (:func:`random_nir_frame`).
 """
 
 from __future__ import annotations
@@ -26,10 +31,19 @@ from irisnav.synth.appearance import (
     Look,
     ShadowBand,
 )
+from irisnav.synth.domains import (
+    DILATED_PUPIL,
+    microscope_appearance,
+    microscope_look,
+    nir_appearance,
+    nir_look,
+    surgical_props,
+)
 from irisnav.synth.errors import SynthError
 from irisnav.synth.model import EyeState, rot_x, rot_y, rot_z
 from irisnav.synth.render import render
 from irisnav.synth.textures import make_textures
+from irisnav.synth.truth import Truth
 from services.common.geometry import Intrinsics
 
 Box5 = tuple[int, float, float, float, float]
@@ -160,9 +174,51 @@ def random_appearance(rng: np.random.Generator, cam: Intrinsics, iris_px: float)
     )
 
 
-def random_eye_frame(rng: np.random.Generator, size_hint: int) -> tuple[np.ndarray, list[Box5]]:
+Frame = tuple[np.ndarray, list[Box5]]
+
+#: the share of each domain among :func:`random_eye_frame`'s frames
+DOMAIN_WEIGHTS: dict[str, float] = {"visible": 0.5, "surgical": 0.3, "nir": 0.2}
+
+
+def _boxes(truth: Truth) -> list[Box5]:
+    boxes: list[Box5] = []
+    if truth.iris_box is not None and truth.iris_visible_fraction > 0.15:
+        boxes.append((0, *truth.iris_box))
+    if truth.sclera_box is not None:
+        boxes.append((1, *truth.sclera_box))
+    return boxes
+
+
+def random_domain(rng: np.random.Generator) -> str:
+    """A domain name of :data:`DOMAIN_WEIGHTS`, drawn with its weight."""
+    r, acc = float(rng.random()), 0.0
+    for name, w in DOMAIN_WEIGHTS.items():
+        acc += w
+        if r < acc:
+            return name
+    return "visible"
+
+
+def random_eye_frame(rng: np.random.Generator, size_hint: int) -> Frame:
     """One random frame (BGR uint8, about ``size_hint`` to 1.4x on its long side) and its boxes (0 = iris,
-    1 = sclera), in the renderer's convention (pixel centres at integers). About 7 % have no eye."""
+    1 = sclera), in the renderer's convention (pixel centres at integers), from a domain drawn with
+    :data:`DOMAIN_WEIGHTS` (the classic randomization, the surgical microscope, mono NIR)."""
+    return random_domain_frame(rng, size_hint, random_domain(rng))
+
+
+def random_domain_frame(rng: np.random.Generator, size_hint: int, domain: str) -> Frame:
+    """A random frame of one domain of :data:`DOMAIN_WEIGHTS`."""
+    if domain == "surgical":
+        return random_surgical_frame(rng, size_hint)
+    if domain == "nir":
+        return random_nir_frame(rng, size_hint)
+    if domain == "visible":
+        return random_visible_frame(rng, size_hint)
+    raise SynthError(f"unknown domain {domain!r}; known: {', '.join(DOMAIN_WEIGHTS)}")
+
+
+def random_visible_frame(rng: np.random.Generator, size_hint: int) -> Frame:
+    """The classic randomization (see the module's docstring). About 7 % have no eye."""
     for _ in range(20):  # a random pose can put the eyeball behind or across the camera plane: draw again
         cam = random_camera(rng, size_hint)
         eye = random_eye(rng, cam, absent=rng.random() < 0.07)
@@ -173,11 +229,76 @@ def random_eye_frame(rng: np.random.Generator, size_hint: int) -> tuple[np.ndarr
             img, truth = render(cam, np.eye(4), eye, app, rng)
         except SynthError:
             continue
-        boxes: list[Box5] = []
-        if truth.iris_box is not None and truth.iris_visible_fraction > 0.15:
-            boxes.append((0, *truth.iris_box))
-        if truth.sclera_box is not None:
-            boxes.append((1, *truth.sclera_box))
-        return img, boxes
+        return img, _boxes(truth)
     raise SynthError("no renderable random eye in 20 draws")
+
+
+def _camera(w: int, h: int, f: float) -> Intrinsics:
+    return Intrinsics(width=w, height=h, fx=f, fy=f, cx=(w - 1) / 2.0, cy=(h - 1) / 2.0)
+
+
+def _eye_facing(rng: np.random.Generator, cam: Intrinsics, uv: tuple[float, float], iris_px: float, r_mm: float,
+                turn_deg: tuple[float, float], roll_deg: float, pupil_mm: float, ball_mm: float = 12.0) -> EyeState:
+    """An eye whose iris (``iris_px`` across when facing the camera) is centred near ``uv``, its gaze turned
+    from the camera by up to ``turn_deg`` (about y, about x) and its head rolled by ``roll_deg``."""
+    z = cam.fx * 2 * r_mm / iris_px
+    d = math.sqrt(ball_mm**2 - r_mm**2)
+    center = np.array([(uv[0] - cam.cx) * z / cam.fx, (uv[1] - cam.cy) * z / cam.fy, z + d])
+    to_cam = -center / np.linalg.norm(center)
+    turn = rot_y(_u(rng, -turn_deg[0], turn_deg[0])) @ rot_x(_u(rng, -turn_deg[1], turn_deg[1]))
+    gaze = turn @ to_cam
+    center = center - d * (gaze - to_cam)  # keep the iris centre (not the eyeball's) near uv
+    return EyeState(eyeball_center_mm=center, gaze=gaze, head_rotation=rot_z(roll_deg), eyeball_radius_mm=ball_mm,
+                    iris_radius_mm=r_mm, pupil_radius_mm=pupil_mm)
+
+
+def random_surgical_frame(rng: np.random.Generator, size_hint: int) -> Frame:
+    """A surgical-microscope frame: the iris 20 % to 90 % of the frame height across (log-uniform), the eye
+    inside a speculum amid drape sheets, swabs and instruments over the limbus; the sclera box is the exposed
+    eyeball."""
+    for _ in range(20):
+        aspect = 16 / 9 if rng.random() < 0.7 else 4 / 3
+        w = round(size_hint * _u(rng, 1.0, 1.4))
+        h = round(w / aspect)
+        cam = _camera(w, h, w * _u(rng, 1.0, 2.2))
+        iris_px = h * _log_u(rng, 0.2, 0.9)
+        spread = 1.0 - iris_px / h  # close-ups stay near the centre
+        uv = (cam.cx + _u(rng, -0.3, 0.3) * spread * w, cam.cy + _u(rng, -0.3, 0.3) * spread * h)
+        r_mm = _u(rng, 5.5, 6.4)
+        roll = _u(rng, -180.0, 180.0)
+        eye = _eye_facing(rng, cam, uv, iris_px, r_mm, (25.0, 25.0) if rng.random() < 0.4 else (12.0, 12.0), roll,
+                          r_mm * _u(rng, *DILATED_PUPIL), _u(rng, 13.0, 20.0))  # a big ball: more sclera
+        look = microscope_look(rng)
+        textures = make_textures(look, rng, float(np.clip(iris_px / 170.0 * 1.3, 0.25, 1.0)))
+        props = surgical_props(rng, w, h, uv, iris_px / 2.0, roll, look)
+        app = microscope_appearance(textures, rng, props)
+        try:
+            img, truth = render(cam, np.eye(4), eye, app, rng)
+        except SynthError:
+            continue
+        return img, _boxes(truth)
+    raise SynthError("no renderable surgical eye in 20 draws")
+
+
+def random_nir_frame(rng: np.random.Generator, size_hint: int) -> Frame:
+    """A mono NIR frame (BGR with equal channels) of a head-mounted eye camera or an iris camera: the iris 15 %
+    to 60 % of the frame height across, often seen off-axis, eyelids over part of the limbus, LED glints."""
+    for _ in range(20):
+        aspect = 4 / 3 if rng.random() < 0.7 else (1.0 if rng.random() < 0.5 else 16 / 9)
+        w = round(size_hint * _u(rng, 1.0, 1.4))
+        h = round(w / aspect)
+        cam = _camera(w, h, w * _u(rng, 0.7, 1.6))
+        iris_px = h * _log_u(rng, 0.15, 0.6)
+        uv = (_u(rng, 0.2, 0.8) * w, _u(rng, 0.2, 0.8) * h)
+        r_mm = _u(rng, 5.5, 6.4)
+        eye = _eye_facing(rng, cam, uv, iris_px, r_mm, (40.0, 35.0) if rng.random() < 0.5 else (20.0, 15.0),
+                          _u(rng, -30.0, 30.0), _u(rng, 1.2, 3.6))
+        textures = make_textures(nir_look(rng), rng, float(np.clip(iris_px / 170.0 * 1.3, 0.25, 1.0)))
+        app = nir_appearance(textures, rng)
+        try:
+            img, truth = render(cam, np.eye(4), eye, app, rng)
+        except SynthError:
+            continue
+        return img, _boxes(truth)
+    raise SynthError("no renderable NIR eye in 20 draws")
 
