@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "demo": ("irisnav.demo", "main", "run the demo graph for a bounded time and print a summary"),
     "render": ("irisnav.synth.cli", "main", "render a synthetic eye scene: SCENE.mp4, camera.yaml, truth.jsonl"),
     "track": ("irisnav.track", "main", "track the iris in a video: one JSON line per frame"),
+    "annotate": ("irisnav.annotate", "main", "annotate real eye images (limbus, iris and eye boxes) with overlays"),
     "eval": ("irisnav.evaluate", "main", "the paper's accuracy tables on rendered protocols"),
     "bench": ("irisnav.bench", "main", "benchmarks: transport, pipeline, arm"),
     "train-detector": ("services.detect.training.cli", "main", "train, evaluate and export the YOLO detector"),

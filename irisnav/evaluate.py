@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -180,8 +181,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--model", default=None, help="detector .onnx (default: the shipped one)")
     p.add_argument("--plot", default="eval_gaze.png", help="PNG of estimated vs true gaze angle")
     p.add_argument("--json", default=None, metavar="OUT")
+    p.add_argument("--real", type=Path, action="append", default=None, metavar="FILE.json",
+                   help="score on annotated real images instead of the rendered scenes (repeatable)")
+    p.add_argument("--split", choices=["val", "train", "all"], default="val", help="with --real: which split")
+    p.add_argument("--sheet", type=Path, default=None, help="with --real: overlay sheet PNG (default FILE.sheet.png)")
+    p.add_argument("--fit-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --real: a fit setting (as the fit stage's --set), e.g. min_confidence=0")
+    p.add_argument("--photo-focal-scale", type=float, default=1.5, help="with --real: photos' f in image widths")
     args = p.parse_args(argv)
     setup_logging("eval")
+    if args.real:
+        return main_real(args)
     figures: dict[str, Any] = {"tracking": {}, "orientation": {}}
     for name in args.scenes:
         figures["tracking"][name] = tracking_figures(run_scene(name, args.frames, args.model))
@@ -210,6 +220,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         plot_gaze(res, Path(args.plot))
         print(f"plot: {args.plot}")
     write_json(args.json, figures)
+    return 0
+
+
+def main_real(args: argparse.Namespace) -> int:
+    from irisnav.evalreal import HEADERS, evaluate_real, rows_of
+    from services.common.errors import BadInput
+
+    from services.common.settings import load_settings
+    from services.common.stage import parse_overrides
+
+    splits = ["train", "val"] if args.split == "all" else [args.split]
+    figs: dict[str, Any] = {}
+    try:
+        fit_cfg = load_settings(FitConfig, None, parse_overrides(args.fit_set), section="fit")
+        for path in args.real:
+            sheet = args.sheet if args.sheet and len(args.real) == 1 else path.with_suffix(".sheet.png")
+            f = evaluate_real(path, args.model, splits, args.photo_focal_scale, sheet, fit_config=fit_cfg)
+            figs[path.name] = f
+            print(table(f"{path.name} (split {args.split}): found = tracked, centre within 0.25 r, radius within 15 %",
+                        HEADERS, rows_of(f)))
+            for name, v in f.items():
+                if name.endswith("/sequence"):
+                    print(f"{name}: {v['frames']} frames, tracked-centre jitter {v['jitter_px']}")
+            print(f"overlay sheet: {sheet}")
+    except BadInput as exc:
+        print(f"irisnav eval: {exc}", file=sys.stderr)
+        return 2
+    write_json(args.json, {"real": figs})
     return 0
 
 

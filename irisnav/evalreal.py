@@ -1,0 +1,275 @@
+"""``irisnav eval --real FILE.json``: the tracker scored on annotated real images.
+
+Photos are tracked one at a time as a 3-frame clip (fresh stages per photo, focal length
+``--photo-focal-scale`` x width), scored on the last frame; a video sequence is tracked in order through
+one set of stages (focal length ``focal_scale`` x width from the file) and scored on its annotated frames.
+Only ``checked`` entries count. Per split: found rate (tracked, centre within 0.25 of the annotated mean
+radius, mean radius within 15 %), precision (found / tracked), centre error median and p95 and IoU median
+over tracked frames, frame-to-frame jitter of the tracked centre on video, and how the confidence of the
+fits separates right from wrong ones. An overlay sheet (annotation green, tracked estimate blue when
+found, red when wrong, untracked fit yellow) is written for a person to look at.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from irisnav.inproc import InprocGraph, Stage
+from irisnav.realdata import (
+    AnnotationSet,
+    Entry,
+    ellipse_iou,
+    is_found,
+    load_annotations,
+    percentile,
+    read_image,
+)
+from irisnav.tools.progress import Progress
+from schemas import EyePose
+from services.capture.config import CaptureConfig
+from services.capture.node import CaptureNode
+from services.capture.synthetic import calibration_of
+from services.common.geometry import Ellipse
+from services.detect.config import DetectConfig
+from services.detect.core import Detector
+from services.detect.node import DetectNode, open_detector
+from services.fit.config import FitConfig
+from services.fit.node import FitNode
+from services.pose.config import PoseConfig
+from services.pose.node import PoseNode
+
+PHOTO_CLIP = 3
+
+
+@dataclass
+class Scored:
+    entry: Entry
+    tracked: bool
+    estimate: Ellipse | None  # the fit carried by the eye pose (tracked or not)
+    confidence: float
+
+    @property
+    def found(self) -> bool:
+        return self.tracked and self.entry.limbus is not None and is_found(self.estimate, self.entry.limbus)
+
+    @property
+    def right(self) -> bool:
+        """The fit (tracked or not) is right by the found rule."""
+        return self.entry.limbus is not None and is_found(self.estimate, self.entry.limbus)
+
+    def centre_error_px(self) -> float | None:
+        if self.estimate is None or self.entry.limbus is None:
+            return None
+        return math.hypot(self.estimate.cx - self.entry.limbus.cx, self.estimate.cy - self.entry.limbus.cy)
+
+
+class Tracker:
+    """Fresh detect -> fit -> pose stages over one shared detector (the model loads once)."""
+
+    def __init__(self, model: str | None, config: FitConfig | None = None) -> None:
+        self.det_cfg = DetectConfig(model=model or "")
+        self.detector: Detector = open_detector(self.det_cfg)
+        self.fit_cfg = config or FitConfig()
+
+    def graph(self) -> InprocGraph:
+        return InprocGraph([
+            Stage("detect", DetectNode(self.det_cfg, self.detector), frozenset({"image", "camera_info"})),
+            Stage("fit", FitNode(self.fit_cfg), frozenset({"regions"})),
+            Stage("pose", PoseNode(PoseConfig()), frozenset({"iris", "camera_info"})),
+        ])
+
+    def run(self, frames: Iterable[np.ndarray], focal_scale: float, fps: float) -> Iterable[EyePose | None]:
+        """One eye pose (or None) per frame, in order."""
+        graph: InprocGraph | None = None
+        capture: CaptureNode | None = None
+        for i, img in enumerate(frames):
+            if capture is None:
+                h, w = img.shape[:2]
+                f = focal_scale * w
+                cal = calibration_of(w, h, f, f, (w - 1) / 2.0, (h - 1) / 2.0)
+                capture = CaptureNode(CaptureConfig(source="images:eval", stamp="media"), cal)
+                graph = self.graph()
+            assert graph is not None
+            eye = None
+            for topic, msg in graph.feed(capture.frame(img, round(i * 1e9 / fps))):
+                if topic == "eye" and isinstance(msg, EyePose):
+                    eye = msg
+            yield eye
+
+
+def _scored(entry: Entry, eye: EyePose | None) -> Scored:
+    est = None
+    if eye is not None and eye.iris is not None:
+        e = eye.iris
+        est = Ellipse(e.cx, e.cy, e.a, e.b, e.angle_deg)
+    return Scored(entry, bool(eye is not None and eye.tracked), est, 0.0 if eye is None else float(eye.confidence))
+
+
+def score_photos(ann: AnnotationSet, entries: list[Entry], tracker: Tracker, focal_scale: float,
+                 bar: Progress | None) -> list[Scored]:
+    out = []
+    for e in entries:
+        img = read_image(ann.resolve(e.image))
+        eyes = list(tracker.run([img] * PHOTO_CLIP, focal_scale, 30.0))
+        out.append(_scored(e, eyes[-1]))
+        if bar:
+            bar.update()
+    return out
+
+
+def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker: Tracker,
+                   bar: Progress | None) -> tuple[list[Scored], list[float]]:
+    """Track the whole sequence; score its annotated frames; the tracked centre's frame-to-frame moves."""
+    spec = ann.sequences[name]
+    files = ann.sequence_frames(name)
+    want = {e.frame: e for e in entries}
+    scored: list[Scored] = []
+    moves: list[float] = []
+    prev: EyePose | None = None
+
+    def frames() -> Iterable[np.ndarray]:
+        for f in files:
+            yield read_image(f)
+            if bar:
+                bar.update()
+
+    for idx, eye in enumerate(tracker.run(frames(), spec.focal_scale, spec.fps)):
+        if eye is not None and eye.tracked and eye.iris is not None:
+            if prev is not None and prev.iris is not None:
+                moves.append(math.hypot(eye.iris.cx - prev.iris.cx, eye.iris.cy - prev.iris.cy))
+            prev = eye
+        else:
+            prev = None
+        if idx in want:
+            scored.append(_scored(want[idx], eye))
+    return scored, moves
+
+
+def figures(scored: Sequence[Scored], moves: Sequence[float] | None = None) -> dict[str, Any]:
+    with_limbus = [s for s in scored if s.entry.limbus is not None]
+    tracked = [s for s in scored if s.tracked]
+    found = [s for s in tracked if s.found]
+    errs = [s.centre_error_px() for s in tracked if s.entry.limbus is not None]
+    errs_f = [e for e in errs if e is not None]
+    ious = [ellipse_iou(s.estimate, s.entry.limbus) for s in tracked if s.estimate and s.entry.limbus]
+    right_c = [s.confidence for s in scored if s.estimate is not None and s.right]
+    wrong_c = [s.confidence for s in scored if s.estimate is not None and not s.right]
+
+    def r(v: float | None, n: int = 3) -> float | None:
+        return None if v is None else round(v, n)
+
+    return {
+        "images": len(scored), "with_limbus": len(with_limbus), "tracked": len(tracked), "found": len(found),
+        "found_rate": r(len(found) / len(with_limbus)) if with_limbus else None,
+        "precision": r(len(found) / len(tracked)) if tracked else None,
+        "tracked_without_limbus": sum(1 for s in tracked if s.entry.limbus is None),
+        "centre_err_px": {"median": r(percentile(errs_f, 50), 2), "p95": r(percentile(errs_f, 95), 2)},
+        "iou_median": r(percentile(ious, 50)),
+        "jitter_px": None if moves is None else {"median": r(percentile(list(moves), 50), 3),
+                                                 "p95": r(percentile(list(moves), 95), 3), "pairs": len(moves)},
+        "confidence": {"right": {"n": len(right_c), "min": r(min(right_c) if right_c else None),
+                                 "median": r(percentile(right_c, 50))},
+                       "wrong": {"n": len(wrong_c), "max": r(max(wrong_c) if wrong_c else None),
+                                 "median": r(percentile(wrong_c, 50))}},
+    }
+
+
+def _tile(img: np.ndarray, s: Scored, width: int = 260) -> np.ndarray:
+    bgr = img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    e = s.entry.limbus
+    if e is not None and bgr.shape[1] > 3 * width:  # large frames: a crop around the annotation
+        r = 1.8 * e.a
+        x0, y0 = max(0, int(e.cx - r)), max(0, int(e.cy - r))
+        x1, y1 = min(bgr.shape[1], int(e.cx + r)), min(bgr.shape[0], int(e.cy + r))
+    else:
+        x0, y0, x1, y1 = 0, 0, bgr.shape[1], bgr.shape[0]
+    z = width / (x1 - x0)
+    t = cv2.resize(bgr[y0:y1, x0:x1], (width, max(1, round((y1 - y0) * z))), interpolation=cv2.INTER_AREA
+                   if z < 1 else cv2.INTER_CUBIC)
+
+    def draw(el: Ellipse, colour: tuple[int, int, int]) -> None:
+        cv2.ellipse(t, ((( el.cx - x0 + 0.5) * z - 0.5, (el.cy - y0 + 0.5) * z - 0.5), (2 * el.a * z, 2 * el.b * z),
+                        el.angle_deg), colour, 1, cv2.LINE_AA)
+
+    if e is not None:
+        draw(e, (0, 255, 0))
+    if s.estimate is not None:
+        draw(s.estimate, (255, 128, 0) if s.found else (0, 0, 255) if s.tracked else (0, 220, 255))
+    label = f"{Path(s.entry.image).stem} {'T' if s.tracked else '-'} c{s.confidence:.2f}"
+    cv2.rectangle(t, (0, t.shape[0] - 14), (t.shape[1], t.shape[0]), (0, 0, 0), -1)
+    cv2.putText(t, label, (2, t.shape[0] - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.38,
+                (255, 255, 255) if s.found or not s.tracked else (0, 0, 255), 1, cv2.LINE_AA)
+    return t
+
+
+def overlay_sheet(ann: AnnotationSet, scored: Sequence[Scored], path: Path, cols: int = 8) -> None:
+    tiles = [_tile(read_image(ann.resolve(s.entry.image)), s) for s in scored]
+    if not tiles:
+        return
+    h = max(t.shape[0] for t in tiles)
+    tiles = [cv2.copyMakeBorder(t, 0, h - t.shape[0] + 3, 0, 3, cv2.BORDER_CONSTANT, value=(30, 30, 30))
+             for t in tiles]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % cols)
+    sheet = np.vstack([np.hstack(tiles[i: i + cols]) for i in range(0, len(tiles), cols)])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), sheet)
+
+
+def evaluate_real(path: Path, model: str | None, splits: Sequence[str], photo_focal_scale: float = 1.5,
+                  sheet: Path | None = None, progress: bool = True,
+                  fit_config: FitConfig | None = None) -> dict[str, Any]:
+    """Figures per (set, split) for the checked entries of annotation file ``path``."""
+    ann = load_annotations(path)
+    checked = [e for e in ann.entries if e.checked and e.split in splits]
+    tracker = Tracker(model, fit_config)
+    out: dict[str, Any] = {}
+    all_scored: list[Scored] = []
+    photos = [e for e in checked if e.sequence is None]
+    seqs = sorted({e.sequence for e in checked if e.sequence is not None})
+    total = len(photos) + sum(len(ann.sequence_frames(s)) for s in seqs)
+    bar = Progress(total, f"eval --real {path.name}") if progress else None
+    for split in splits:
+        ph = [e for e in photos if e.split == split]
+        if ph:
+            sc = score_photos(ann, ph, tracker, photo_focal_scale, bar)
+            out[f"photos/{split}"] = figures(sc)
+            all_scored += sc
+    for name in seqs:
+        ents = [e for e in checked if e.sequence == name]
+        sc, moves = score_sequence(ann, name, ents, tracker, bar)
+        all_scored += sc
+        for split in splits:
+            part = [s for s in sc if s.entry.split == split]
+            if part:
+                out[f"{name}/{split}"] = figures(part, moves if len(splits) == 1 else None)
+        out[f"{name}/sequence"] = {"frames": len(ann.sequence_frames(name)),
+                                   "jitter_px": figures(sc, moves)["jitter_px"]}
+    if bar:
+        bar.close()
+    if sheet is not None:
+        overlay_sheet(ann, all_scored, sheet)
+    return out
+
+
+def rows_of(figs: dict[str, Any]) -> list[list[Any]]:
+    rows = []
+    for name, f in figs.items():
+        if "found" not in f:
+            continue
+        c = f["confidence"]
+        jit = f["jitter_px"]["median"] if f.get("jitter_px") else "-"
+        rows.append([name, f["images"], f["tracked"], f["found"], f["found_rate"], f["precision"],
+                     f["centre_err_px"]["median"], f["centre_err_px"]["p95"], f["iou_median"], jit,
+                     f"{c['right']['min']}/{c['wrong']['max']}"])
+    return rows
+
+
+HEADERS = ["set/split", "images", "tracked", "found", "found rate", "precision", "err med px", "err p95 px",
+           "IoU med", "jitter px", "conf right min/wrong max"]
