@@ -1,8 +1,12 @@
 """``irisnav train-detector``: render (once) a synthetic training set, train, export ONNX, evaluate.
 
-Reproduce the shipped model (services/detect/models/irisnav_yolo.onnx and .json)::
+Reproduce the shipped model (services/detect/models/irisnav_yolo.onnx and .json): the exact command is
+the ``command`` of the model's .json (and its README); it fine-tunes the previous model (``--init-from``)
+on renders mixed with the annotated real images' training split (``--real-annotations``)::
 
     irisnav train-detector --minutes 90 --real ../shared/data/real-eyes --overlay .cache/real_overlay.png
+    irisnav train-detector --init-from BASE.onnx --real-annotations tests/data/real/photos.json \
+        tests/data/real/surgery.json --minutes 60 ...
 
 ``--eval-only`` evaluates an existing model (``--model``, default the one under ``--out``) on the
 held-out synthetic set and, with ``--real DIR``, on real photos (counts and an overlay contact sheet).
@@ -19,7 +23,7 @@ import shlex
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -57,6 +61,12 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--model", type=Path, default=None, help="model to evaluate (default OUT/NAME.onnx)")
     p.add_argument("--real", type=Path, default=None, help="folder of real eye photos to check the model on")
     p.add_argument("--overlay", type=Path, default=None, help="contact sheet PNG of the real-photo detections")
+    p.add_argument("--init-from", type=Path, default=None,
+                   help="start from this exported model's weights (same spec); batch norms stay frozen")
+    p.add_argument("--real-annotations", type=Path, nargs="*", default=None,
+                   help="annotation files whose checked 'train' entries are mixed into the training set")
+    p.add_argument("--real-fraction", type=float, default=0.35,
+                   help="fraction of the training set made from the real images (with --real-annotations)")
     p.add_argument("--scene-frames", type=int, default=8, help="frames of each named synthetic scene to check")
     p.add_argument("--smoke", action="store_true", help="a few steps of a tiny model on a tiny set (for tests)")
     args = p.parse_args(argv)
@@ -119,6 +129,10 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{row['crop_holds_iris']}/{row['frames']}, centre error median {row['center_error_px_median']:.2f} px")
     report.update(model=os.path.relpath(model_path.resolve(), REPO), size_bytes=model_path.stat().st_size,
                   eval_seed=EVAL_SEED, heldout=asdict(metrics), scenes=scenes, inference=timing)
+    if args.real_annotations:
+        rv = real_val(detector, args.real_annotations)
+        print(f"real validation split: {rv['summary']}")
+        report["real_val"] = rv
     if args.real is not None:
         real = check_real(detector, args.real, args.overlay)
         print(f"real photos: {real['plausible']}/{real['images']} with a plausible iris box")
@@ -126,6 +140,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     out.write_text(json.dumps(report, indent=1) + "\n")
     print(f"wrote {out}")
     return 0
+
+
+def real_val(detector: Detector, files: Sequence[Path]) -> dict[str, object]:
+    """AP50 / AP50-95 and the iris figures on the checked 'val' entries (never trained on), per file and all."""
+    from services.detect.training.real import load_real_eyes
+
+    out: dict[str, object] = {}
+    every: list[Sample] = []
+    for f in files:
+        frames: list[Sample] = []
+        for eye in load_real_eyes([f], split="val", allow_empty=True):
+            from irisnav.realdata import visible_iris_box
+
+            h, w = eye.image.shape[:2]
+            boxes: list[tuple[int, float, float, float, float]] = []
+            if eye.limbus is not None:
+                b = visible_iris_box(eye.limbus, eye.eye_box, (w, h))
+                boxes.append((0, b[0] + 0.5, b[1] + 0.5, b[2] + 0.5, b[3] + 0.5))
+            if eye.eye_box is not None:
+                b = eye.eye_box
+                boxes.append((1, b[0] + 0.5, b[1] + 0.5, b[2] + 0.5, b[3] + 0.5))
+            frames.append((eye.image, boxes))
+        if not frames:
+            continue
+        m = run_eval(detector, frames)
+        out[f.name] = asdict(m)
+        print(f"real validation {f.name}: {m.summary()}")
+        every += frames
+    m = run_eval(detector, every)
+    out["all"] = asdict(m)
+    out["summary"] = m.summary()
+    return out
 
 
 def scene_check(detector: Detector, per_scene: int) -> dict[str, dict[str, float]]:
@@ -153,7 +199,7 @@ def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, ob
     """Render or reuse the set, train, export; returns the training half of the report."""
     import torch
 
-    from services.detect.training.data import Augment, batches, render_set
+    from services.detect.training.data import Augment, JoinedSets, SampleSet, batches, render_set
     from services.detect.training.export import export_onnx, max_export_error
     from services.detect.training.model import TINY, ModelSpec, count_parameters
     from services.detect.training.train import TrainConfig, train
@@ -161,14 +207,35 @@ def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, ob
     spec = TINY if args.smoke else ModelSpec()
     cfg = TrainConfig(imgsz=args.imgsz, batch=args.batch, steps=args.steps, minutes=args.minutes, lr=args.lr,
                       threads=args.threads, seed=args.seed, spec=spec, log_every=1 if args.smoke else 20)
-    cache = args.cache / f"train_{args.imgsz}_s{args.seed}_n{args.train_images}"
+    n_real = round(args.real_fraction * args.train_images) if args.real_annotations else 0
+    n_synth = args.train_images - n_real
     t0 = time.monotonic()
-    data = render_set(cache, args.train_images, args.imgsz, args.seed, synth_sample, workers=args.workers)
+    # the renderer's domains (visible, surgical microscope, NIR) are version 2 of the synthetic set
+    data: SampleSet = render_set(args.cache / f"train_{args.imgsz}_s{args.seed}_n{n_synth}_v2", n_synth, args.imgsz,
+                                 args.seed, synth_sample, workers=args.workers)
+    if args.real_annotations:
+        from services.detect.training.real import RealSampler, load_real_eyes
+
+        eyes = load_real_eyes(list(args.real_annotations), split="train")
+        real_fn = RealSampler(eyes)
+        log.info("%d samples made from %d annotated real training images", n_real, len(eyes))
+        real = render_set(args.cache / f"real_{args.imgsz}_s{args.seed}_n{n_real}_{real_fn.__qualname__}", n_real,
+                          args.imgsz, args.seed, real_fn, workers=args.workers)
+        data = JoinedSets([data, real])  # type: ignore[list-item]
     render_s = time.monotonic() - t0
-    result = train(cfg, batches(data, args.batch, np.random.default_rng(args.seed), Augment()))
+    model = None
+    if args.init_from is not None:
+        from services.detect.training.model import Detector as TorchDetector
+        from services.detect.training.warmstart import load_onnx_weights, max_load_error
+
+        model = load_onnx_weights(TorchDetector(spec), args.init_from, args.imgsz)
+        log.info("started from %s (max difference to its ONNX %.1e)", args.init_from,
+                 max_load_error(model, args.init_from, args.imgsz))
+        cfg = replace(cfg, freeze_bn=True)
+    result = train(cfg, batches(data, args.batch, np.random.default_rng(args.seed), Augment()), model)
     export_onnx(result.model, model_path, args.imgsz,
                 {"params": str(count_parameters(result.model)), "train_steps": str(result.steps)})
-    torch.save({"spec": asdict(spec), "state_dict": result.model.state_dict()}, cache / "last_ema.pt")
+    torch.save({"spec": asdict(spec), "state_dict": result.model.state_dict()}, args.cache / "last_ema.pt")
     err = max_export_error(result.model, model_path, args.imgsz)
     log.info("onnx vs torch max abs difference %.2e", err)
     return {

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -67,6 +68,9 @@ class DiskSet:
 
     def labels(self, i: int) -> NDArray[np.float32]:
         return self.boxes[self.starts[i]: self.starts[i + 1], 1:]
+
+    def image(self, i: int) -> NDArray[np.uint8]:
+        return np.asarray(self.images[i])
 
 
 _WORKER_FN: SampleFn | None = None
@@ -202,10 +206,43 @@ def make_batch(pairs: list[tuple[NDArray[np.uint8], NDArray[np.float32]]]) -> Ba
     return Batch(images=images, cls=cls, boxes=boxes, mask=mask)
 
 
-def batches(data: DiskSet, batch_size: int, rng: np.random.Generator, aug: Augment) -> Iterator[Batch]:
+class SampleSet(Protocol):
+    def __len__(self) -> int: ...
+
+    def image(self, i: int) -> NDArray[np.uint8]: ...
+
+    def labels(self, i: int) -> NDArray[np.float32]: ...
+
+
+@dataclass
+class JoinedSets:
+    """Several rendered sets read as one (e.g. the synthetic set and the one made from real images)."""
+
+    parts: list[DiskSet]
+
+    def __len__(self) -> int:
+        return sum(len(p) for p in self.parts)
+
+    def _where(self, i: int) -> tuple[DiskSet, int]:
+        for p in self.parts:
+            if i < len(p):
+                return p, i
+            i -= len(p)
+        raise IndexError(i)
+
+    def image(self, i: int) -> NDArray[np.uint8]:
+        part, j = self._where(i)
+        return part.image(j)
+
+    def labels(self, i: int) -> NDArray[np.float32]:
+        part, j = self._where(i)
+        return part.labels(j)
+
+
+def batches(data: SampleSet, batch_size: int, rng: np.random.Generator, aug: Augment) -> Iterator[Batch]:
     """Endless shuffled, augmented batches."""
     while True:
         order = rng.permutation(len(data))
         for k in range(0, len(order) - batch_size + 1, batch_size):
             idx = np.sort(order[k: k + batch_size])
-            yield make_batch([augment(np.asarray(data.images[i]), data.labels(i), rng, aug) for i in idx])
+            yield make_batch([augment(data.image(int(i)), data.labels(int(i)), rng, aug) for i in idx])

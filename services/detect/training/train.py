@@ -36,6 +36,7 @@ class TrainConfig:
     threads: int = 2
     seed: int = 0
     log_every: int = 20
+    freeze_bn: bool = False  # keep batch norms as they are (a model loaded from ONNX has them folded)
     spec: ModelSpec = field(default_factory=ModelSpec)
 
 
@@ -95,6 +96,10 @@ def train(cfg: TrainConfig, data: Iterator[Batch], model: Detector | None = None
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     model = (model or Detector(cfg.spec)).to(memory_format=torch.channels_last).train()  # type: ignore[call-overload]
+    if cfg.freeze_bn:
+        for m in model.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.eval()
     ema = EMA(model, cfg.ema_decay, cfg.ema_ramp)
     opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.99))
     criterion = DetectionLoss(model)
