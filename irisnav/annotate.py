@@ -416,6 +416,9 @@ def apply(args: argparse.Namespace, ann: AnnotationSet) -> tuple[list[Entry], di
     for name in corrected:
         names[name].checked = False
     for name in args.accept or []:
+        if name in corrected:
+            raise BadInput(f"--accept {name}: it was corrected in this same call; look at its new overlay first, "
+                           "then accept it in another call")
         for e in (ann.entries if name == "all" else [get(name, "--accept")]):
             e.checked = True
             touched[e.name] = e

@@ -106,7 +106,12 @@ def test_annotate_cli_corrects_accepts_and_draws(tmp_path: Path) -> None:
     assert ann.entries[0].limbus is None and not ann.entries[0].checked and ann.entries[0].group == "eye"
     assert annotate_main([str(img), "--out", str(out), "--points", "eye1_l.png=60,90 140,90 100,50 100,130",
                           "--eye-box", "eye1_l.png=40,60,170,120", "--uncertainty", "eye1_l.png=1.5",
-                          "--split", "eye1_l.png=val", "--accept", "eye1_l.png"]) == 0
+                          "--split", "eye1_l.png=val"]) == 0
+    assert not load_annotations(out).entries[0].checked
+    # accepting in the call that corrects is refused: the new overlay must be looked at first
+    assert annotate_main([str(img), "--out", str(out), "--ellipse", "eye1_l.png=100,90,40,40,0",
+                          "--accept", "eye1_l.png"]) == 2
+    assert annotate_main(["--out", str(out), "--accept", "eye1_l.png"]) == 0
     e = load_annotations(out).entries[0]
     assert e.checked and e.split == "val" and e.uncertainty_px == 1.5 and e.limbus is not None
     assert e.limbus.a == pytest.approx(40, abs=0.01)
