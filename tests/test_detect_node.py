@@ -87,12 +87,14 @@ def test_no_detection_still_publishes_empty_regions() -> None:
     assert node.counters["found.none"] == 1
 
 
-def test_mono_and_jpeg_frames_are_converted_to_bgr() -> None:
+def test_mono_and_jpeg_frames_are_converted_to_bgr_for_the_model_and_mono_stays_mono_in_the_crop() -> None:
     fake = FakeDetector(EYE)
     node = DetectNode(DetectConfig(), fake)
     gray = frame()[:, :, 0].copy()
     r = only_regions(node.handle("image", raw(gray), 0))
-    assert r.crop is not None and r.crop.encoding == "bgr8"
+    assert r.crop is not None and r.crop.encoding == "mono8"
+    assert np.array_equal(np.frombuffer(r.crop.data, np.uint8).reshape(r.crop.height, r.crop.width),
+                          gray[r.crop.y0: r.crop.y0 + r.crop.height, r.crop.x0: r.crop.x0 + r.crop.width])
     ok, jpg = cv2.imencode(".jpg", frame())
     assert ok
     only_regions(node.handle("image", CompressedImage(header=HEADER, format="jpeg", data=jpg.tobytes()), 0))

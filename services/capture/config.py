@@ -18,6 +18,9 @@ class CaptureConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     frames: int = 0
     loop: bool = False
     transport: Literal["raw", "jpeg"] = "raw"
+    #: pixels sent: "auto" = as the source gives them, except that a source whose first frame has three equal
+    #: channels (a mono NIR or grayscale camera read through a colour API) is sent as mono8; or force one
+    pixel_format: Literal["auto", "bgr8", "mono8"] = "auto"
     jpeg_quality: int = 90
     camera_info_every: int = 30
     wait_match_s: float = 10.0

@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from schemas import Box, CameraCalibration, CompressedImage, Crop, Message, RawImage, Regions
+from services.common.images import compressed_size
 from services.detect.config import DetectConfig
 from services.detect.core import Detection, Detector, choose_eye, eye_region_crop, shifted, zoom_window
 
@@ -56,12 +57,48 @@ def raw_to_bgr(msg: RawImage) -> NDArray[np.uint8]:
     return np.asarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), dtype=np.uint8) if channels == 1 else img
 
 
-def compressed_to_bgr(msg: CompressedImage) -> NDArray[np.uint8]:
+#: without camera_info, the most pixels a compressed frame may claim (4096 x 4096; decoded that is 48 MiB)
+MAX_PIXELS_UNKNOWN = 4096 * 4096
+
+
+def compressed_to_bgr(msg: CompressedImage, expected: tuple[int, int] | None = None) -> NDArray[np.uint8]:
+    """Decode a JPEG/PNG frame, after reading its size from its header: a frame whose size is not
+    ``expected`` (camera_info's), or too large without one, is refused before it is decoded."""
+    size = compressed_size(msg.data, msg.format)
+    if size is None:
+        raise BadFrame("bad_image", f"frame seq {msg.header.seq}: {msg.format} data ({len(msg.data)} bytes) "
+                                    f"does not decode (its header gives no size)")
+    if expected is not None and size != expected:
+        raise BadFrame("size_mismatch", f"frame seq {msg.header.seq} is {size[0]}x{size[1]} (its header) but "
+                                        f"camera_info says {expected[0]}x{expected[1]}")
+    if min(size) < 1 or (expected is None and size[0] * size[1] > MAX_PIXELS_UNKNOWN):
+        raise BadFrame("bad_size", f"frame seq {msg.header.seq}: {size[0]}x{size[1]} is not a frame this stage "
+                                   f"decodes without camera_info")
     img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR) if msg.data else None
     if img is None:
         raise BadFrame("bad_image", f"frame seq {msg.header.seq}: {msg.format} data ({len(msg.data)} bytes) "
                                     f"does not decode")
     return np.asarray(img, dtype=np.uint8)
+
+
+def is_mono(msg: RawImage | CompressedImage) -> bool:
+    """A mono8 raw frame, or a grayscale (single-component) JPEG."""
+    if isinstance(msg, RawImage):
+        return msg.encoding == "mono8"
+    return msg.format == "jpeg" and jpeg_components(msg.data) == 1
+
+
+def jpeg_components(data: bytes) -> int | None:
+    """Number of colour components in a baseline/progressive JPEG's frame header (None if not found)."""
+    i = 2
+    n = len(data)
+    while i + 9 < n and data[i] == 0xFF:
+        marker = data[i + 1]
+        length = (data[i + 2] << 8) | data[i + 3]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int(data[i + 9])
+        i += 2 + length
+    return None
 
 
 def to_box(d: Detection, names: dict[int, str]) -> Box:
@@ -97,7 +134,7 @@ class DetectNode:
 
     def _frame(self, msg: RawImage | CompressedImage) -> Outputs:
         try:
-            img = raw_to_bgr(msg) if isinstance(msg, RawImage) else compressed_to_bgr(msg)
+            img = raw_to_bgr(msg) if isinstance(msg, RawImage) else compressed_to_bgr(msg, self.expected_size)
             self._check_size(msg, img)
         except BadFrame as exc:
             return self._reject(exc.reason, str(exc))
@@ -150,7 +187,10 @@ class DetectNode:
         crop = None
         if rect is not None:
             x0, y0, x1, y1 = rect
-            pixels = np.ascontiguousarray(img[y0:y1, x0:x1])
-            crop = Crop(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, encoding="bgr8", data=pixels.tobytes())
+            # a mono camera's crop stays mono (fit makes no colour assumption then)
+            mono = is_mono(msg)
+            pixels = np.ascontiguousarray(img[y0:y1, x0:x1, 0] if mono else img[y0:y1, x0:x1])
+            crop = Crop(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, encoding="mono8" if mono else "bgr8",
+                        data=pixels.tobytes())
         return Regions(header=msg.header, image_width=w, image_height=h,
                        boxes=tuple(to_box(x, d.names) for x in chosen), crop=crop)
