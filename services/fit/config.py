@@ -22,6 +22,13 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     coarse_ransac_iterations: int = 24
     coarse_ransac_threshold_frac: float = 0.04
 
+    # limbus search (an extra start for the refinement): the circle with the largest mean radial rise
+    limbus_search: bool = True
+    search_centres: int = 9
+    """centres tried per axis (a square grid)"""
+    search_centre_frac: float = 0.3
+    """how far from the box centre the centres reach, as a fraction of the expected radius"""
+
     # refinement: edges along normals of the current ellipse
     rays: int = 96
     refine_iterations: int = 2
@@ -62,10 +69,22 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """uncertainty of that centre as a fraction of a (sclera box error, anatomy, perspective)"""
     eye_gate: float = 3.0
     """fits more than eye_gate sigmas from the prior are rejected (RANSAC hypotheses: twice that)"""
+    lid_margin_frac: float = 0.08
+    """edges within this fraction of the expected radius of the eye opening's top or bottom (the sclera box) are
+    lid margins, lashes or drape edges, not the limbus: left out (0 = off)"""
     eye_gate_support: float = 0.6
     """the gate applies only to fits whose support is below this fraction of the rays"""
 
+    # video: the last found ellipse starts the next frame's search while it is this recent
+    track_max_age_s: float = 0.25
+
     # acceptance
+    min_confidence: float = 0.0
+    """fits below this confidence (edge support x box agreement) are not found: lost rather than wrong"""
+    box_tolerance: float = 0.12
+    """box agreement: relative differences of size and centre (in box widths) that cost nothing: the box's own error"""
+    box_sigma: float = 0.08
+    """box agreement: spread of the differences beyond the tolerance"""
     interior_contrast: float = 0.06
     """least median (outside - inside) / outside of the image just outside (1.1-1.25) and inside (0.75-0.9 of
     the way from the centre) the inlier edges: the iris is darker than the sclera around it, even over-exposed;

@@ -30,6 +30,8 @@ Coordinates returned are full-frame pixels, origin at the top-left pixel's centr
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
 import cv2
@@ -71,21 +73,24 @@ class FitResult:
 
 
 def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: BoxPx | None,
-             config: FitConfig) -> FitResult:
+             config: FitConfig, previous: Ellipse | None = None) -> FitResult:
     """Fit the limbus ellipse inside ``iris_box``.
 
     ``crop`` is the eye-region image (HxW mono or HxWx3 BGR, uint8) whose top-left pixel is at
     ``offset = (x0, y0)`` in the full frame; the boxes are full-frame ``(x0, y0, x1, y1)``.
     The sclera centre is the sclera box's centre: the detector boxes the visible eye (sclera and
     iris inside the lid opening), so it does not follow the iris as the eye turns. Raises
-    :class:`FitInputError` if the crop or the iris box is unusable.
+    :class:`FitInputError` if the crop or the iris box is unusable. ``previous`` (full-frame), a video's
+    last fit, is tried first.
     """
     mono = to_mono(crop)
     ox, oy = offset
     box = _box_in_crop(iris_box, mono.shape, ox, oy)
     sclera = None if sclera_box is None else (sclera_box[0] - ox, sclera_box[1] - oy,
                                               sclera_box[2] - ox, sclera_box[3] - oy)
-    fit = _fit_in_crop(mono, crop, box, sclera, config)
+    prev = None if previous is None else Ellipse(previous.cx - ox, previous.cy - oy, previous.a, previous.b,
+                                                 previous.angle_deg)
+    fit = _fit_in_crop(mono, crop, box, sclera, config, prev)
     centre = None if sclera_box is None else ((sclera_box[0] + sclera_box[2]) / 2.0,
                                               (sclera_box[1] + sclera_box[3]) / 2.0)
     e = fit.ellipse
@@ -176,6 +181,9 @@ class _Prior:
     depth_ratio: float
     eye_sigma_frac: float
     eye_gate: float
+    lid_band: tuple[float, float] | None = None
+    """edge points must lie between these rows (crop px): the eye opening less a margin, where lid margins,
+    lashes and drape edges make dark->bright edges that are not the limbus"""
 
     @staticmethod
     def from_boxes(box: BoxPx, sclera: BoxPx | None, radius: float, cfg: FitConfig) -> _Prior:
@@ -183,9 +191,14 @@ class _Prior:
         eye = None
         if sclera is not None and cfg.eye_prior:
             eye = ((sclera[0] + sclera[2]) / 2.0, (sclera[1] + sclera[3]) / 2.0)
+        band = None
+        if sclera is not None and cfg.lid_margin_frac > 0:
+            m = cfg.lid_margin_frac * radius
+            if sclera[3] - sclera[1] > 2 * m + 0.5 * radius:
+                band = (sclera[1] + m, sclera[3] - m)
         return _Prior(box[0] - mx, box[1] - my, box[2] + mx, box[3] + my, cfg.min_size_ratio * radius,
                       cfg.max_size_ratio * radius, cfg.min_axis_ratio, eye, cfg.eye_depth_ratio,
-                      cfg.eye_sigma_frac, cfg.eye_gate)
+                      cfg.eye_sigma_frac, cfg.eye_gate, band)
 
     def rejection(self, e: Ellipse, eye: bool = True) -> str:
         """Why ``e`` cannot be the boxed iris ("" if it can); the eye prior counts if ``eye``."""
@@ -254,7 +267,8 @@ class _Candidate:
 # ------------------------------------------------------------------------------------ the fit
 
 
-def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig) -> FitResult:
+def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig,
+                 previous: Ellipse | None = None) -> FitResult:
     """The fit in crop pixels (sclera centre not set)."""
     radius = max(box[2] - box[0], box[3] - box[1]) / 2.0
     sx0, sy0, sx1, sy1 = _grow(box, cfg.search_frac + 0.2, mono.shape)
@@ -264,27 +278,40 @@ def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg
     bgr = crop[sy0:sy1, sx0:sx1] if crop.ndim == 3 and crop.shape[2] == 3 and cfg.whiteness_weight else None
     patch = _Patch(img, bgr, sx0, sy0)
     prior = _Prior.from_boxes(box, sclera, radius, cfg)
-    fit = _fit_with(prior, mono, patch, box, radius, cfg)
-    if not fit.found and prior.eye is not None:
-        # the sclera box may be wrong; a fit that disagrees with it is worth half as much
-        retry = _fit_with(replace(prior, eye=None), mono, patch, box, radius, cfg)
+    fit = _fit_with(prior, mono, patch, box, radius, cfg, previous)
+    if not fit.found and (prior.eye is not None or prior.lid_band is not None):
+        # the sclera box may be wrong; a fit that disagrees with it (its centre, its lid band) is worth half as much
+        retry = _fit_with(replace(prior, eye=None, lid_band=None), mono, patch, box, radius, cfg, previous)
         fit = replace(retry, confidence=0.5 * retry.confidence) if retry.found else fit
+    if fit.found and fit.confidence < cfg.min_confidence:
+        return replace(fit, found=False, reason="low_confidence")  # lost rather than wrong
     return fit
 
 
-def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: float, cfg: FitConfig) -> FitResult:
+def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: float, cfg: FitConfig,
+              previous: Ellipse | None = None) -> FitResult:
     threshold = max(cfg.inlier_threshold_px, cfg.inlier_threshold_frac * radius)
     rng = np.random.default_rng(cfg.seed)
-    starts = []
-    coarse = _coarse_ellipse(mono, box, radius, prior, cfg, rng)
-    if coarse is not None and not prior.rejection(coarse, eye=False):
-        starts.append(coarse)
-    starts.append(Ellipse((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0,
-                          (box[2] - box[0]) / 2.0, (box[3] - box[1]) / 2.0, 0.0))
+
+    def starts() -> Iterator[Ellipse]:
+        """The paper's coarse ellipse, the box's inscribed ellipse, then (only if neither gave a well-supported
+        fit: the loop below stops at one) the limbus search's circle; a video's last fit comes first."""
+        if previous is not None and not prior.rejection(previous, eye=False):
+            yield previous
+        coarse = _coarse_ellipse(mono, box, radius, prior, cfg, rng)
+        if coarse is not None and not prior.rejection(coarse, eye=False):
+            yield coarse
+        yield Ellipse((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0, (box[2] - box[0]) / 2.0,
+                      (box[3] - box[1]) / 2.0, 0.0)
+        if cfg.limbus_search:
+            found = limbus_search(patch.img, box, radius, (patch.x0, patch.y0), cfg)
+            if found is not None and not prior.rejection(found, eye=False):
+                yield found
+
     best: _Candidate | None = None
     reason = "no_edges"
     rejected: _Candidate | None = None
-    for start in starts:
+    for start in starts():
         cand, reason = _refine(patch, start, radius, threshold, prior, cfg, rng)
         if cand is not None and not reason:
             # a fit seen nearly all round needs no eye prior (which is only weak perspective)
@@ -292,7 +319,9 @@ def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: flo
         if cand is None or reason:
             rejected = rejected or cand
             continue
-        if best is None or cand.score(threshold) > best.score(threshold):
+        # the better-supported candidate that fills the box wins (a pupil, lid or instrument edge does not)
+        if best is None or (cand.score(threshold) * box_agreement(cand.ellipse, box, cfg)
+                            > best.score(threshold) * box_agreement(best.ellipse, box, cfg)):
             best = cand
         if best.score(threshold) >= 0.6 * cfg.rays:
             break
@@ -301,8 +330,73 @@ def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: flo
     if best is None:
         e = None if rejected is None else rejected.ellipse
         return FitResult(found=False, ellipse=e, reason=reason)
+    support = min(best.score(threshold) / cfg.rays, 1.0)
+    confidence = support * box_agreement(best.ellipse, box, cfg)
     return FitResult(found=True, ellipse=best.ellipse, inliers=best.inliers, residual_px=best.residual_px,
-                     confidence=min(best.score(threshold) / cfg.rays, 1.0))
+                     confidence=confidence)
+
+
+def box_agreement(e: Ellipse, box: BoxPx, cfg: FitConfig) -> float:
+    """How well the ellipse fills the detector's iris box, in (0, 1]: its horizontal extent and centre against the
+    box's (lids rarely hide the sides; the detector boxes the iris under instruments), and its vertical extent
+    at least the box's (lids clip the box, never the ellipse). Differences within the box's own error
+    (``box_tolerance``) cost nothing; a fit to a pupil, a lid fold or an instrument's edge is smaller than the
+    box or off its centre."""
+    t = math.radians(e.angle_deg)
+    hx = math.hypot(e.a * math.cos(t), e.b * math.sin(t))
+    hy = math.hypot(e.a * math.sin(t), e.b * math.cos(t))
+    bw, bh = (box[2] - box[0]) / 2.0, (box[3] - box[1]) / 2.0
+    tol = cfg.box_tolerance
+
+    def beyond(x: float) -> float:
+        return max(abs(x) - tol, 0.0) / cfg.box_sigma
+
+    width = beyond(hx / bw - 1.0)
+    height = beyond(min(hy / bh - 1.0, 0.0))
+    centre = beyond(0.5 * (e.cx - (box[0] + box[2]) / 2.0) / bw)  # in box widths, as the size terms
+    return math.exp(-0.5 * (width * width + height * height + centre * centre))
+
+
+# ------------------------------------------------------------------ limbus search (integro-differential)
+
+
+def limbus_search(img: NDArray[np.float32], box: BoxPx, radius: float, origin: tuple[int, int],
+                  cfg: FitConfig) -> Ellipse | None:
+    """The circle (crop px) around which the mean dark->bright radial step is largest (Daugman's
+    integro-differential operator), over centres near the box's and radii of 0.65-1.35 x ``radius``.
+
+    The mean runs over the lateral and lower sectors (the upper lid hides the top of most limbi) and uses
+    the median over angles within each sector, so glints, lashes and instruments crossing a few rays do not
+    move it; a limbus is a long, continuous edge, which a pupil edge (far inside) or a lid fold is not."""
+    ox, oy = origin
+    cx0, cy0 = (box[0] + box[2]) / 2.0 - ox, (box[1] + box[3]) / 2.0 - oy
+    n_c = cfg.search_centres
+    span = cfg.search_centre_frac * radius
+    offs = np.linspace(-span, span, n_c)
+    gx, gy = np.meshgrid(cx0 + offs, cy0 + offs)
+    cxs, cys = gx.ravel(), gy.ravel()
+    sectors = [(-50.0, 50.0), (130.0, 230.0), (60.0, 120.0)]
+    thetas = np.concatenate([np.radians(np.linspace(lo, hi, 24)) for lo, hi in sectors])
+    sector_of = np.repeat(np.arange(len(sectors)), 24)
+    rho = np.linspace(0.65, 1.35, 36) * radius
+    xs = cxs[:, None, None] + rho[None, None, :] * np.cos(thetas)[None, :, None]
+    ys = cys[:, None, None] + rho[None, None, :] * np.sin(thetas)[None, :, None]
+    v = cv2.remap(img, xs.reshape(-1, len(rho)).astype(np.float32), ys.reshape(-1, len(rho)).astype(np.float32),
+                  cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=math.nan)
+    v = v.reshape(len(cxs), len(thetas), len(rho)).astype(np.float64)
+    step = np.full(v.shape, np.nan)
+    step[:, :, 2:-2] = (v[:, :, 4:] + v[:, :, 3:-1]) - (v[:, :, 1:-3] + v[:, :, :-4])  # rise across ~2 bins
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        per_sector = np.stack([np.nanmedian(step[:, sector_of == k, :], axis=1) for k in range(len(sectors))], 1)
+        # the two lateral sectors must both rise: take the weaker of them, plus half the lower one
+        score = np.minimum(per_sector[:, 0], per_sector[:, 1]) + 0.5 * np.nan_to_num(per_sector[:, 2], nan=0.0)
+    score = np.where(np.isfinite(score), score, -np.inf)
+    k = int(np.argmax(score))
+    i, j = divmod(k, len(rho))
+    if not np.isfinite(score[i, j]) or score[i, j] <= 0:
+        return None
+    return Ellipse(float(cxs[i]) + ox, float(cys[i]) + oy, float(rho[j]), float(rho[j]), 0.0)
 
 
 # -------------------------------------------------------------------------- coarse step (the paper)
@@ -351,6 +445,9 @@ def _refine(patch: _Patch, start: Ellipse, radius: float, threshold: float, prio
     for it in range(cfg.refine_iterations):
         half = max(cfg.search_min_px, cfg.search_frac * radius * cfg.search_shrink**it)
         pts, wts = _edge_points(patch, e, half, cfg)
+        if prior.lid_band is not None:
+            inside = (pts[:, 1] >= prior.lid_band[0]) & (pts[:, 1] <= prior.lid_band[1])
+            pts, wts = pts[inside], wts[inside]
         if len(pts) < cfg.min_inliers:
             return None, "too_few_edges"
         if it == 0:

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from schemas import Box, Crop, EllipseMsg, IrisFit, Message, Regions
+from services.common.geometry import Ellipse
 from services.fit.config import FitConfig
 from services.fit.core import BoxPx, FitInputError, FitResult, Image, fit_iris
 
@@ -26,6 +27,7 @@ class FitNode:
         self.config = config if config is not None else FitConfig()
         self.config.validate()
         self.counters: collections.Counter[str] = collections.Counter()
+        self._last: tuple[Ellipse, int] | None = None  # the last found ellipse and its stamp (a video's track)
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         if topic != "regions":
@@ -36,6 +38,8 @@ class FitNode:
             return []
         self.counters["received.regions"] += 1
         result = self._fit(msg)
+        if result.found and result.ellipse is not None:
+            self._last = (result.ellipse, msg.header.stamp_ns)
         self.counters["published.iris"] += 1
         self.counters["found" if result.found else f"not_found.{result.reason}"] += 1
         return [("iris", _to_message(msg, result))]
@@ -60,11 +64,18 @@ class FitNode:
             return self._reject(msg, "no_crop", "regions carry an iris box but no crop")
         try:
             pixels = _pixels(msg.crop)
-            return fit_iris(pixels, (msg.crop.x0, msg.crop.y0), _xyxy(iris), sclera_box, self.config)
+            return fit_iris(pixels, (msg.crop.x0, msg.crop.y0), _xyxy(iris), sclera_box, self.config,
+                            self._previous(msg.header.stamp_ns))
         except FitInputError as exc:
             return self._reject(msg, exc.reason, str(exc))
         except (ValueError, cv2.error, np.linalg.LinAlgError) as exc:  # a bug, but never a crash
             return self._reject(msg, "fit_error", f"{type(exc).__name__}: {exc}", exc_info=True)
+
+    def _previous(self, stamp_ns: int) -> Ellipse | None:
+        """The last found ellipse if it is recent (a video: it starts this frame's search)."""
+        if self._last is None or not 0 <= stamp_ns - self._last[1] <= self.config.track_max_age_s * 1e9:
+            return None
+        return self._last[0]
 
     def _reject(self, msg: Message, reason: str, detail: str, exc_info: bool = False) -> FitResult:
         self.counters[f"rejected.{reason}"] += 1

@@ -1,0 +1,126 @@
+"""Fit pieces made for real limbi: the integro-differential limbus search, the box agreement that ranks and scores
+candidates, the lid band that keeps lid margins out, the confidence gate, and a video's last fit as a start."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import msgspec
+import numpy as np
+import pytest
+
+from irisnav.realdata import is_found, load_annotations, read_image
+from schemas import Box, Crop, Header, IrisFit, Regions
+from services.common.geometry import Ellipse
+from services.fit.config import FitConfig
+from services.fit.core import box_agreement, fit_iris, limbus_search
+from services.fit.node import FitNode
+
+REAL = Path(__file__).parent / "data" / "real"
+TRACK_THRESHOLD = 0.05  # the min_confidence calibrated on the training split (see FitConfig)
+
+CFG = FitConfig()
+
+
+def eye_image(cx: float = 160.0, cy: float = 120.0, r: float = 50.0, lids: bool = False,
+              swab: bool = False) -> np.ndarray:
+    """A textured iris with a pupil on a sclera, optional lids over its top and bottom and a white swab over its
+    right side; drawn at 4x and reduced (anti-aliased edges)."""
+    s = 4
+    rng = np.random.default_rng(1)
+    big = np.full((240 * s, 320 * s, 3), (205, 210, 215), np.uint8)
+    cv2.circle(big, (round(cx * s), round(cy * s)), round(r * s), (95, 80, 60), -1, cv2.LINE_AA)
+    for _ in range(60):  # radial iris fibres
+        t = rng.uniform(0, 2 * math.pi)
+        p0 = (round((cx + 0.45 * r * math.cos(t)) * s), round((cy + 0.45 * r * math.sin(t)) * s))
+        p1 = (round((cx + 0.92 * r * math.cos(t)) * s), round((cy + 0.92 * r * math.sin(t)) * s))
+        cv2.line(big, p0, p1, (int(rng.integers(50, 130)),) * 3, s)
+    cv2.circle(big, (round(cx * s), round(cy * s)), round(0.4 * r * s), (15, 15, 15), -1, cv2.LINE_AA)
+    if lids:
+        skin = (120, 150, 190)
+        cv2.rectangle(big, (0, 0), (320 * s, round((cy - 0.7 * r) * s)), skin, -1)
+        cv2.line(big, (0, round((cy - 0.7 * r) * s)), (320 * s, round((cy - 0.7 * r) * s)), (30, 30, 30), 3 * s)
+        cv2.rectangle(big, (0, round((cy + 0.8 * r) * s)), (320 * s, 240 * s), skin, -1)
+    if swab:
+        cv2.rectangle(big, (round((cx + 0.8 * r) * s), 0), (320 * s, 240 * s), (250, 250, 250), -1)
+    img = cv2.resize(big, (320, 240), interpolation=cv2.INTER_AREA)
+    return np.asarray(img, np.uint8)
+
+
+def truth(cx: float = 160.0, cy: float = 120.0, r: float = 50.0) -> Ellipse:
+    # drawing at 4x and reducing puts pixel centres 3/8 px up-left of the big image's
+    return Ellipse(cx - 0.375, cy - 0.375, r, r, 0.0)
+
+
+def test_box_agreement_is_one_within_the_box_error_and_falls_for_a_smaller_fit() -> None:
+    box = (100.0, 70.0, 200.0, 170.0)
+    assert box_agreement(Ellipse(150, 120, 50, 50, 0), box, CFG) == pytest.approx(1.0)
+    assert box_agreement(Ellipse(154, 120, 53, 47, 0), box, CFG) == pytest.approx(1.0)  # within tolerance
+    small = box_agreement(Ellipse(140, 120, 38, 36, 0), box, CFG)  # a pupil or an instrument's edge
+    assert small < 0.2
+    lid = box_agreement(Ellipse(150, 120, 50, 50, 0), (100.0, 90.0, 200.0, 150.0), CFG)  # lids clip the box
+    assert lid == pytest.approx(1.0)
+
+
+def test_limbus_search_finds_the_limbus_from_an_offset_box() -> None:
+    img = cv2.cvtColor(eye_image(), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    found = limbus_search(img, (118.0, 75.0, 218.0, 175.0), 50.0, (0, 0), CFG)  # box 8 px right, 5 down
+    assert found is not None
+    t = truth()
+    assert math.hypot(found.cx - t.cx, found.cy - t.cy) < 4.0 and found.a == pytest.approx(50.0, abs=3.0)
+
+
+def _oracle(name: str) -> list[tuple[bool, bool, float]]:
+    """(found, right, confidence) of the fit with the annotated iris and eye boxes on the training split of a real
+    annotation file (what the fit does when the detector is right)."""
+    ann = load_annotations(REAL / name)
+    out = []
+    for e in ann.entries:
+        if e.split != "train" or e.limbus is None or e.iris_box is None:
+            continue
+        res = fit_iris(read_image(ann.resolve(e.image)), (0, 0), e.iris_box, e.eye_box, CFG)
+        out.append((res.found, is_found(res.ellipse, e.limbus), res.confidence))
+    return out
+
+
+@pytest.mark.parametrize("name,least_right,most_wrong", [("photos.json", 13, 1), ("surgery.json", 28, 2)])
+def test_real_limbi_with_the_annotated_boxes(name: str, least_right: int, most_wrong: int) -> None:
+    """Lid margins, lashes, glasses glare, a swab over the limbus: with right boxes the fit finds most limbi, and
+    what it gets wrong scores under the tracking threshold the stage ships with."""
+    res = _oracle(name)
+    right = sum(f and r for f, r, _ in res)
+    wrong_confident = sum(f and not r and c >= TRACK_THRESHOLD for f, r, c in res)
+    assert right >= least_right and wrong_confident <= most_wrong, (right, wrong_confident, len(res))
+
+
+def test_low_confidence_fits_are_not_found_but_keep_their_ellipse() -> None:
+    img = eye_image()
+    box = (110.0, 70.0, 210.0, 170.0)
+    res = fit_iris(img, (0, 0), box, None, CFG)
+    assert res.found
+    gated = fit_iris(img, (0, 0), box, None, msgspec.structs.replace(CFG, min_confidence=res.confidence + 0.01))
+    assert not gated.found and gated.reason == "low_confidence" and gated.ellipse is not None
+
+
+def _regions(img: np.ndarray, box: tuple[float, float, float, float], seq: int, stamp_ns: int) -> Regions:
+    return Regions(header=Header(seq=seq, stamp_ns=stamp_ns, frame_id="camera"), image_width=img.shape[1],
+                   image_height=img.shape[0],
+                   boxes=(Box(label="iris", class_id=0, score=0.9, x0=box[0], y0=box[1], x1=box[2], y1=box[3]),),
+                   crop=Crop(x0=0, y0=0, width=img.shape[1], height=img.shape[0], encoding="bgr8",
+                             data=np.ascontiguousarray(img).tobytes()))
+
+
+def test_a_video_track_starts_from_the_last_fit_only_while_it_is_recent() -> None:
+    node = FitNode(CFG)
+    img = eye_image()
+    box = (110.0, 70.0, 210.0, 170.0)
+    (_, first), = node.handle("regions", _regions(img, box, 0, 0), 0)
+    assert isinstance(first, IrisFit) and first.found
+    assert node._previous(int(0.1e9)) is not None  # noqa: SLF001 (the node's own memory)
+    assert node._previous(int(1e9)) is None  # noqa: SLF001 (too old: a new search)
+    assert node._previous(-1) is None  # noqa: SLF001 (time went back: a new stream)
+    (_, second), = node.handle("regions", _regions(img, box, 1, int(33e6)), 0)
+    assert isinstance(second, IrisFit) and second.found and second.iris is not None and first.iris is not None
+    assert abs(second.iris.cx - first.iris.cx) < 0.05
