@@ -96,6 +96,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     for proc in graph.process:
         if proc.name == "recorder":
             proc.args = with_option(with_option(proc.args, "--rrd", args.rrd), "--mcap", args.mcap)
+    for path in (args.rrd, args.mcap):
+        # the demo's own output is replaced (the recorder itself never overwrites a log: it moves it aside)
+        if Path(path).is_file():
+            log.info("replacing the previous demo's %s", path)
+            Path(path).unlink()
     sup = Supervisor(graph, Path(args.log_dir))
     signal.signal(signal.SIGINT, lambda *_: sup.stop.set())
     signal.signal(signal.SIGTERM, lambda *_: sup.stop.set())
