@@ -226,7 +226,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 def main_real(args: argparse.Namespace) -> int:
     from irisnav.evalreal import HEADERS, evaluate_real, rows_of
     from services.common.errors import BadInput
-
     from services.common.settings import load_settings
     from services.common.stage import parse_overrides
 

@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from irisnav.annotate import fit_points, main as annotate_main, refine
+from irisnav.annotate import fit_points, refine
+from irisnav.annotate import main as annotate_main
 from irisnav.realdata import (
     box_of_ellipse,
     ellipse_iou,
