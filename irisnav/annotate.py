@@ -293,28 +293,25 @@ def _numbers(text: str, n: int, flag: str) -> tuple[float, ...]:
     return vals
 
 
-def _points(text: str) -> list[tuple[float, float]]:
+def _number_pairs(text: str, sep: str, flag: str, what: str) -> list[tuple[float, float]]:
     out = []
-    for tok in text.replace(";", " ").split():
-        x, _, y = tok.partition(",")
+    for tok in text.replace(";", " ").split() if sep == "," else text.split(","):
+        a, _, b = tok.partition(sep)
         try:
-            out.append((float(x), float(y)))
+            out.append((float(a), float(b)))
         except ValueError:
-            raise BadInput(f"--points: {tok!r} is not x,y") from None
+            raise BadInput(f"{flag}: {tok!r} is not {what}") from None
     return out
+
+
+def _points(text: str) -> list[tuple[float, float]]:
+    """``"x,y x,y ..."`` (or ``;``-separated)."""
+    return _number_pairs(text, ",", "--points", "x,y")
 
 
 def _arcs(text: str) -> list[tuple[float, float]]:
-    if not text:
-        return [(0.0, 360.0)]
-    out = []
-    for tok in text.split(","):
-        lo, _, hi = tok.partition(":")
-        try:
-            out.append((float(lo), float(hi)))
-        except ValueError:
-            raise BadInput(f"--refine: arc {tok!r} is not deg0:deg1") from None
-    return out
+    """``"deg0:deg1,deg2:deg3"``; all round when empty."""
+    return _number_pairs(text, ":", "--refine", "deg0:deg1") if text else [(0.0, 360.0)]
 
 
 def build_parser() -> argparse.ArgumentParser:

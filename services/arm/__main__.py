@@ -9,13 +9,13 @@ import argparse
 import time
 from collections.abc import Sequence
 
-from schemas import DecodeError
 from services.arm.backend import ArmBackend, ArmConnectError, apply_commands
 from services.arm.config import ArmConfig
 from services.arm.node import ArmNode
-from services.common.bus import Received, decode_for_topic
+from services.common.bus import Received
 from services.common.errors import BadInput
 from services.common.run import Service, open_service, publish_traced, service_main
+from services.common.run import dispatch as common_dispatch
 from services.common.stage import stage_parser, stage_settings
 
 
@@ -38,21 +38,10 @@ def make_backend(cfg: ArmConfig) -> ArmBackend:
 
 
 def dispatch(svc: Service, node: ArmNode, item: Received) -> None:
-    """Decode one received sample (a bad one is rejected with a counted, logged reason) and hand it to the node
-    with its arrival time on the monotonic clock (freshness) and the wall clock (to judge its stamp)."""
-    try:
-        msg = decode_for_topic(item)
-    except DecodeError as exc:
-        svc.counters[f"rejected.{exc.reason}"] += 1
-        svc.log.warning("rejected message on %s: %s", item.topic, exc)
-        return
-    try:
-        outs = node.handle(item.topic, msg, item.arrival_mono_ns or time.monotonic_ns(), item.arrival_ns)
-    except Exception:  # a node bug must not take the service down; count and log it
-        svc.counters["rejected.node_error"] += 1
-        svc.log.exception("node failed on %s seq=%s", item.topic, msg.header.seq)
-        return
-    publish_traced(svc, "arm", outs, item.arrival_ns)
+    """The common dispatch, handing the node the sample's arrival time on the monotonic clock (freshness) and
+    on the wall clock (to judge its stamp)."""
+    common_dispatch(svc, "arm", node, item, lambda msg: node.handle(
+        item.topic, msg, item.arrival_mono_ns or time.monotonic_ns(), item.arrival_ns))
 
 
 def control_loop(svc: Service, node: ArmNode, backend: ArmBackend, rate_hz: float) -> None:

@@ -195,9 +195,11 @@ def open_service(name: str, args: argparse.Namespace, conf: zenoh.Config | None 
                 svc._token.undeclare()
 
 
-def dispatch(svc: Service, stage: str, node: Node, item: Received) -> None:
+def dispatch(svc: Service, stage: str, node: Node, item: Received,
+             handle: Callable[[Message], Outputs] | None = None) -> None:
     """Decode one received sample (a bad one is rejected with a counted, logged reason), hand it
-    to the node, and publish what it returns with this stage's trace stamp."""
+    to the node (``node.handle(topic, msg, now)``, or ``handle(msg)`` when given), and publish what it
+    returns with this stage's trace stamp."""
     try:
         msg = decode_for_topic(item)
     except DecodeError as exc:
@@ -205,7 +207,7 @@ def dispatch(svc: Service, stage: str, node: Node, item: Received) -> None:
         svc.log.warning("rejected message on %s: %s", item.topic, exc)
         return
     try:
-        outs = node.handle(item.topic, msg, time.time_ns())
+        outs = handle(msg) if handle is not None else node.handle(item.topic, msg, time.time_ns())
     except Exception:  # a node bug must not take the service down; count and log it
         svc.counters["rejected.node_error"] += 1
         svc.log.exception("node failed on %s seq=%s", item.topic, msg.header.seq)
