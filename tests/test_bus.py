@@ -67,6 +67,32 @@ def test_latest_inbox_keeps_only_the_newest_and_counts_skips() -> None:
     assert inbox.counters["skipped.image"] == 4 and inbox.counters["dropped.arm/enable"] == 2
 
 
+def test_wake_ends_a_blocked_get_within_50_ms() -> None:
+    """A stop signal calls wake(): the processing thread's get() must return at once, not at its timeout."""
+    import threading
+    import time
+
+    inbox = Inbox()
+    inbox.add("image", "latest")
+    done: list[float] = []
+
+    def worker() -> None:
+        t0 = time.monotonic()
+        assert inbox.get(timeout=5.0) is None
+        done.append(time.monotonic() - t0)
+
+    th = threading.Thread(target=worker)
+    th.start()
+    time.sleep(0.2)  # the worker is now blocked in get()
+    t_wake = time.monotonic()
+    inbox.wake()
+    th.join(timeout=2.0)
+    assert done and time.monotonic() - t_wake < 0.05 + 0.02 and done[0] < 0.2 + 0.05 + 0.05
+    inbox.push(Received("image", b"x", "x", 0))  # a wake is used up: later gets wait for samples again
+    got = inbox.get(0.1)
+    assert got is not None and got.payload == b"x" and inbox.get(0.05) is None
+
+
 def test_wrong_type_on_a_topic_is_rejected() -> None:
     from schemas import WrongType, encode
 

@@ -215,6 +215,7 @@ class Inbox:
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
+        self._woken = False
         self._slots: dict[str, _Slot] = {}
         self._order: collections.deque[str] = collections.deque()
         self.counters: collections.Counter[str] = collections.Counter()
@@ -246,13 +247,18 @@ class Inbox:
     def get(self, timeout: float | None) -> Received | None:
         """The next sample in arrival order (newest for ``latest`` topics), or None on timeout."""
         with self._cond:
-            if not self._order and not self._cond.wait_for(lambda: bool(self._order), timeout):
+            if not self._order:
+                self._cond.wait_for(lambda: bool(self._order) or self._woken, timeout)
+            self._woken = False
+            if not self._order:
                 return None
             topic = self._order.popleft()
             return self._slots[topic].items.popleft()
 
     def wake(self) -> None:
+        """End a blocked :meth:`get` now (it returns None), e.g. on a stop signal."""
         with self._cond:
+            self._woken = True
             self._cond.notify_all()
 
 
