@@ -13,15 +13,15 @@ from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
 from services.capture.sources import ArmFollower, Source, open_source
 from services.capture.synthetic import truth_message
-from services.common.bus import add_bus_args, decode_for_topic
+from services.common.bus import decode_for_topic
 from services.common.calibration import CalibrationError, parse_calibration
 from services.common.errors import BadInput
-from services.common.run import Service, add_service_args, open_service, publish_traced, service_main
-from services.common.settings import load_settings
+from services.common.run import Service, open_service, publish_traced, service_main
+from services.common.stage import stage_parser, stage_settings
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m services.capture", description=__doc__)
+    p = stage_parser("python -m services.capture", __doc__)
     p.add_argument("--source", help="video:PATH | images:DIR | camera:INDEX|URL | synthetic:SCENE | "
                    "synthetic-arm:SCENARIO (closed loop: follows arm/state)")
     p.add_argument("--calibration", help="camera calibration: ROS camera_info YAML or OpenCV YAML/JSON")
@@ -37,8 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-alive", dest="wait_alive", action="append", default=None, metavar="SERVICE",
                    help="wait for this service's liveliness before the first frame (repeatable)")
     p.add_argument("--stamp", choices=["wall", "media"], help="header stamps: capture clock or media time")
-    add_service_args(p)
-    add_bus_args(p)
+    p.add_argument("--pixel-format", dest="pixel_format", choices=["auto", "bgr8", "mono8"],
+                   help="pixels sent (auto: mono8 for a mono source)")
     return p
 
 
@@ -127,9 +127,8 @@ def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) 
 
 def body(args: argparse.Namespace) -> int:
     names = ("source", "calibration", "rate", "ack", "ack_timeout_s", "frames", "loop", "transport", "jpeg_quality",
-             "wait_match_s", "wait_alive", "stamp")
-    overrides = {k: getattr(args, k) for k in names}
-    cfg = load_settings(CaptureConfig, args.config, overrides, section="capture")
+             "wait_match_s", "wait_alive", "stamp", "pixel_format")
+    cfg = stage_settings(CaptureConfig, args, "capture", {k: getattr(args, k) for k in names})
     source = open_source(cfg.source)
     if cfg.ack and isinstance(source, ArmFollower):
         source.close()
