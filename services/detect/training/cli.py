@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import platform
 import shlex
 import sys
@@ -37,16 +36,18 @@ from services.detect.training.realcheck import check_real
 
 log = logging.getLogger("irisnav.detect.training")
 
-REPO = Path(__file__).resolve().parents[3]
 EVAL_SEED = 20_240_917  # the held-out set: fixed, and never a training seed (those are small integers)
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="irisnav train-detector", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, default=SHIPPED_MODEL.parent, help="folder for irisnav_yolo.onnx and .json")
+    p.add_argument("--out", type=Path, default=None,
+                   help="folder for NAME.onnx and NAME.json (required unless --eval-only; to ship a model, "
+                        "copy it into services/detect/models/ after looking at its report)")
     p.add_argument("--name", default=SHIPPED_MODEL.stem, help="model file name without extension")
-    p.add_argument("--cache", type=Path, default=REPO / ".cache" / "detect", help="folder for the rendered set")
+    p.add_argument("--cache", type=Path, default=Path(".cache") / "detect",
+                   help="folder for the rendered sets (relative to the current folder)")
     p.add_argument("--minutes", type=float, default=90.0, help="wall-clock training budget")
     p.add_argument("--steps", type=int, default=100_000, help="step budget (whichever budget ends first)")
     p.add_argument("--batch", type=int, default=16)
@@ -70,6 +71,10 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--scene-frames", type=int, default=8, help="frames of each named synthetic scene to check")
     p.add_argument("--smoke", action="store_true", help="a few steps of a tiny model on a tiny set (for tests)")
     args = p.parse_args(argv)
+    if args.out is None and not args.eval_only:
+        p.error("--out DIR is required: training writes its model where you say")
+    if args.out is None and args.model is None:
+        args.model = SHIPPED_MODEL
     if args.imgsz % 32 or args.imgsz < 64:
         p.error(f"--imgsz {args.imgsz} must be a multiple of 32, >= 64")
     if args.smoke:
@@ -127,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, row in scenes.items():
         print(f"scene {name}: iris found {row['iris_found']}/{row['frames']}, crop holds iris "
               f"{row['crop_holds_iris']}/{row['frames']}, centre error median {row['center_error_px_median']:.2f} px")
-    report.update(model=os.path.relpath(model_path.resolve(), REPO), size_bytes=model_path.stat().st_size,
+    report.update(model=model_path.name, size_bytes=model_path.stat().st_size,
                   eval_seed=EVAL_SEED, heldout=asdict(metrics), scenes=scenes, inference=timing)
     if args.real_annotations:
         rv = real_val(detector, args.real_annotations)
