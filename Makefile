@@ -31,7 +31,8 @@ test-distributed: venv
 	$(PY) -m pytest -q tests/test_distributed_*.py tests/test_fuzz_*.py
 
 test-fast: venv
-	$(PY) -m pytest -q -m "not slow"
+	@start=$$(date +%s); $(PY) -m pytest -q -m "not slow"; rc=$$?; \
+	echo "make test-fast: $$(( $$(date +%s) - start )) s (slow tests left out: make test runs them)"; exit $$rc
 
 demo: venv
 	$(PY) -m irisnav demo deploy/local.toml --duration 20 --rrd demo.rrd --mcap demo.mcap

@@ -17,6 +17,18 @@ cv2.setNumThreads(1)
 from irisnav.tools.procs import free_port, stop  # noqa: E402
 
 
+#: test modules that start process graphs, network namespaces or training, or track whole real sequences:
+#: ``make test-fast`` (``-m "not slow"``) leaves them out
+SLOW_MODULES = ("test_distributed_", "test_closed_loop_e2e", "test_recorder_e2e", "test_e2e_arm",
+                "test_detect_training", "test_real_eval", "test_redteam_deploy", "test_e2e_foundation")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.path.name.startswith(SLOW_MODULES):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture
 def port() -> int:
     return free_port()
