@@ -165,7 +165,12 @@ def figures(scored: Sequence[Scored], moves: Sequence[float] | None = None) -> d
     def r(v: float | None, n: int = 3) -> float | None:
         return None if v is None else round(v, n)
 
+    per_image = [{"image": Path(s.entry.image).name, "frame": s.entry.frame, "tracked": s.tracked, "found": s.found,
+                  "right": s.right, "confidence": round(s.confidence, 4),
+                  "centre_err_px": None if s.centre_error_px() is None else round(s.centre_error_px() or 0.0, 2)}
+                 for s in scored]
     return {
+        "per_image": per_image,
         "images": len(scored), "with_limbus": len(with_limbus), "tracked": len(tracked), "found": len(found),
         "found_rate": r(len(found) / len(with_limbus)) if with_limbus else None,
         "precision": r(len(found) / len(tracked)) if tracked else None,

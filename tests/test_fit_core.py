@@ -193,16 +193,31 @@ def test_local_shadow_edge_across_the_limbus() -> None:
 
 def test_eyelids_cover_the_limbus() -> None:
     """eyelids720: lids hide the top and bottom of the limbus (only 55-77 % of the iris shows,
-    the crop is cut to the lid opening). No frame lost; near frontal sub-pixel."""
+    the crop is cut to the lid opening). With the whiteness weights (the renderer's skin is coloured, its sclera
+    white): no frame lost; near frontal sub-pixel."""
     scene = get_scene("eyelids720")
     frames = shots(scene, 16, seed=5)
-    results = [fit(s) for s in frames]
+    cfg = msgspec.structs.replace(CFG, whiteness_weight=True)
+    results = [fit(s, cfg) for s in frames]
     err = errors(results, frames)
     assert all(r.found for r in results)
     # min_size_ratio 0.7 turns down the smaller contours lid margins make (0.55, needed by the first, looser
     # detector, let one of these 16 frames lock onto one at 35 px)
     assert np.all(err < 15.0), err.round(2)
     assert np.median(err) <= 2.5, err.round(2)
+    frontal = [e for e, s in zip(err, frames, strict=True) if s.truth.iris_visible_fraction >= 0.74]
+    assert frontal and np.median(frontal) <= 0.5, err.round(2)
+
+
+def test_eyelids_without_whiteness_weights_the_default() -> None:
+    """The default leaves colour out (on real photos and surgery it removed more limbus edges than lid edges):
+    on the renderer's lids that costs accuracy at the strongest tilts -- measured 1 of 16 lost to the confidence
+    gate, 2 off by 20-32 px -- while near-frontal frames stay sub-pixel. A known cost, bounded here."""
+    frames = shots(get_scene("eyelids720"), 16, seed=5)
+    results = [fit(s) for s in frames]
+    err = errors(results, frames)
+    assert sum(not r.found for r in results) <= 1
+    assert np.sum(err[np.isfinite(err)] > 15.0) <= 2, err.round(2)
     frontal = [e for e, s in zip(err, frames, strict=True) if s.truth.iris_visible_fraction >= 0.74]
     assert frontal and np.median(frontal) <= 0.5, err.round(2)
 

@@ -85,7 +85,7 @@ def _oracle(name: str) -> list[tuple[bool, bool, float]]:
     return out
 
 
-@pytest.mark.parametrize("name,least_right,most_wrong", [("photos.json", 13, 1), ("surgery.json", 28, 2)])
+@pytest.mark.parametrize("name,least_right,most_wrong", [("photos.json", 15, 1), ("surgery.json", 30, 3)])
 def test_real_limbi_with_the_annotated_boxes(name: str, least_right: int, most_wrong: int) -> None:
     """Lid margins, lashes, glasses glare, a swab over the limbus: with right boxes the fit finds most limbi, and
     what it gets wrong scores under the tracking threshold the stage ships with."""

@@ -22,6 +22,12 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     coarse_ransac_iterations: int = 24
     coarse_ransac_threshold_frac: float = 0.04
 
+    adaptive_channel: bool = True
+    """colour crops: fit in the channel where the sclera beside the iris is brightest against it (else the
+    darkest channel)"""
+    max_working_radius_px: float = 100.0
+    """an iris box larger than this (half its longer side) is fitted on the crop scaled down to it (0 = never)"""
+
     # limbus search (an extra start for the refinement): the circle with the largest mean radial rise
     limbus_search: bool = True
     search_centres: int = 9
@@ -44,8 +50,13 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """least dark->bright rise across an edge, relative to its bright side (shadow-invariant)"""
     contrast_span_px: float = 2.0
     """the rise is taken between the points this far inside and outside the edge"""
-    whiteness_weight: bool = True
-    """weight the edges of colour crops by how white their outer side is (sclera, not skin)"""
+    whiteness_weight: bool = False
+    """weight the edges of colour crops by how white their outer side is (sclera, not skin). Off by default:
+    on the real training photos and surgery frames it removed more limbus edges (shadowed, warm-lit or
+    reddish scleras) than lid edges, which the lid band and the box agreement now keep out"""
+    whiteness_floor: float = 0.0
+    """the least weight of an edge however coloured its outer side: real scleras in shadow, under a warm or a
+    microscope's light are seldom white, so colour only prefers edges, it does not remove them"""
     whiteness_range: tuple[float, float] = (0.7, 0.9)
     """whiteness (min/max colour channel, balanced on the sclera) mapped to weights 0..1"""
     ransac_iterations: int = 64
@@ -79,7 +90,7 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     track_max_age_s: float = 0.25
 
     # acceptance
-    min_confidence: float = 0.0
+    min_confidence: float = 0.05
     """fits below this confidence (edge support x box agreement) are not found: lost rather than wrong"""
     box_tolerance: float = 0.12
     """box agreement: relative differences of size and centre (in box widths) that cost nothing: the box's own error"""

@@ -86,16 +86,51 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
     mono = to_mono(crop)
     ox, oy = offset
     box = _box_in_crop(iris_box, mono.shape, ox, oy)
+    if config.adaptive_channel and crop.ndim == 3 and crop.shape[2] == 3:
+        mono = working_channel(crop, mono, box)
     sclera = None if sclera_box is None else (sclera_box[0] - ox, sclera_box[1] - oy,
                                               sclera_box[2] - ox, sclera_box[3] - oy)
     prev = None if previous is None else Ellipse(previous.cx - ox, previous.cy - oy, previous.a, previous.b,
                                                  previous.angle_deg)
-    fit = _fit_in_crop(mono, crop, box, sclera, config, prev)
+    radius = max(box[2] - box[0], box[3] - box[1]) / 2.0
+    scale = config.max_working_radius_px / radius if config.max_working_radius_px > 0 else 1.0
+    if scale < 1.0:
+        # a large iris (a close-up, a surgical microscope) is fitted at a working scale: the refinement's
+        # pixel-sized settings (blur, contrast span, sample step) suit irises of up to this radius
+        fit = _fit_scaled(mono, crop, box, sclera, config, prev, scale)
+    else:
+        fit = _fit_in_crop(mono, crop, box, sclera, config, prev)
     centre = None if sclera_box is None else ((sclera_box[0] + sclera_box[2]) / 2.0,
                                               (sclera_box[1] + sclera_box[3]) / 2.0)
     e = fit.ellipse
     return replace(fit, ellipse=None if e is None else Ellipse(e.cx + ox, e.cy + oy, e.a, e.b, e.angle_deg),
                    sclera_center=centre)
+
+
+def _fit_scaled(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig,
+                previous: Ellipse | None, scale: float) -> FitResult:
+    """The fit on the crop resized by ``scale`` (< 1), its ellipse mapped back to crop pixels (pixel centres at
+    integers in both: x_small = (x + 0.5) * scale - 0.5)."""
+    h, w = mono.shape[:2]
+    size = (max(8, round(w * scale)), max(8, round(h * scale)))
+    sx, sy = size[0] / w, size[1] / h
+
+    def down_box(b: BoxPx) -> BoxPx:
+        return ((b[0] + 0.5) * sx - 0.5, (b[1] + 0.5) * sy - 0.5, (b[2] + 0.5) * sx - 0.5, (b[3] + 0.5) * sy - 0.5)
+
+    small_mono = np.asarray(cv2.resize(mono, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    small_crop = small_mono if crop.ndim == 2 or crop.shape[2] == 1 else np.asarray(
+        cv2.resize(crop, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    prev = None if previous is None else Ellipse((previous.cx + 0.5) * sx - 0.5, (previous.cy + 0.5) * sy - 0.5,
+                                                 previous.a * sx, previous.b * sy, previous.angle_deg)
+    fit = _fit_in_crop(small_mono, small_crop, down_box(box), None if sclera is None else down_box(sclera), cfg, prev)
+    e = fit.ellipse
+    if e is None:
+        return fit
+    # sx and sy differ by under a pixel's worth: the axes scale back by their mean
+    k = 2.0 / (sx + sy)
+    return replace(fit, ellipse=Ellipse((e.cx + 0.5) / sx - 0.5, (e.cy + 0.5) / sy - 0.5, e.a * k, e.b * k,
+                                        e.angle_deg), residual_px=fit.residual_px * k)
 
 
 def plain_fit(crop: Image, offset: tuple[int, int], iris_box: BoxPx, k: float = 0.95,
@@ -131,6 +166,34 @@ def to_mono(crop: Image) -> Image:
     if crop.shape[0] < 8 or crop.shape[1] < 8:
         raise FitInputError("crop_too_small", f"crop of {crop.shape[1]}x{crop.shape[0]} px is too small")
     return np.ascontiguousarray(crop)
+
+
+def working_channel(crop: Image, darkest: Image, box: BoxPx) -> Image:
+    """Of the darkest channel (the default) and the three colour channels, the one in which the ring just
+    outside the box's inscribed circle (the sclera beside the iris) is brightest against the ring inside it
+    (the iris), relative to the outside: the red channel for a blue iris on a reddish sclera, the darkest one
+    for a brown iris on a white sclera. Only the lateral sectors count (lids cover the top and bottom)."""
+    cx, cy = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
+    r = max(box[2] - box[0], box[3] - box[1]) / 2.0
+    t = np.radians(np.concatenate([np.linspace(-35, 35, 15), np.linspace(145, 215, 15)]))
+    inner, outer = np.array([0.65, 0.75, 0.85]) * r, np.array([1.12, 1.22, 1.32]) * r
+    h, w = darkest.shape[:2]
+
+    def ring(img: Image, radii: NDArray[np.float64]) -> float:
+        xs = (cx + np.outer(radii, np.cos(t))).astype(np.float32)
+        ys = (cy + np.outer(radii, np.sin(t))).astype(np.float32)
+        v = cv2.remap(img, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+        v = v[v >= 0] if v.dtype != np.uint8 else v[(xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)]
+        return float(np.median(v)) if v.size else math.nan
+
+    best, best_score = darkest, -math.inf
+    for img in (darkest, crop[:, :, 0], crop[:, :, 1], crop[:, :, 2]):
+        img = np.ascontiguousarray(img)
+        i, o = ring(img, inner), ring(img, outer)
+        score = (o - i) / max(o, 32.0)
+        if math.isfinite(score) and score > best_score + 0.02:  # another channel must be clearly better
+            best, best_score = img, score
+    return best
 
 
 # ------------------------------------------------------------------------------------ input checks
@@ -563,7 +626,8 @@ def _outer_whiteness(bgr: Image, ex: FloatArray, ey: FloatArray, nx: FloatArray,
     col = col / np.maximum(col[bright].mean(axis=0), 1.0)
     white = col.min(axis=1) / np.maximum(col.max(axis=1), 1e-6)
     w0, w1 = cfg.whiteness_range
-    return np.clip((white - w0) / (w1 - w0), 0.0, 1.0)
+    floor = cfg.whiteness_floor
+    return floor + (1.0 - floor) * np.clip((white - w0) / (w1 - w0), 0.0, 1.0)
 
 
 def _tukey_refit(e: Ellipse, pts: FloatArray, wts: FloatArray, threshold: float) -> Ellipse | None:

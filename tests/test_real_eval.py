@@ -1,0 +1,53 @@
+"""The tracker on annotated real data, through the stages' own nodes and wire codec (``irisnav eval --real``):
+floors on the validation splits (never trained or tuned on), so a regression on real eyes fails CI. The figures
+the floors sit under are in the closing notes of the real-eyes issue; the floors leave a margin for the
+machine-to-machine differences of a float pipeline, not for a worse tracker."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from irisnav.evalreal import evaluate_real
+
+REAL = Path(__file__).parent / "data" / "real"
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    sheet = tmp_path_factory.mktemp("real") / "photos.png"
+    figs = evaluate_real(REAL / "photos.json", None, ["val"], sheet=sheet, progress=False)
+    assert sheet.exists()
+    return figs["photos/val"]
+
+
+@pytest.fixture(scope="module")
+def surgery() -> dict[str, Any]:
+    return evaluate_real(REAL / "surgery.json", None, ["val"], progress=False)
+
+
+def test_real_photos_validation_floors(photos: dict[str, Any]) -> None:
+    assert photos["images"] == 16
+    assert photos["found_rate"] >= FLOORS["photos"]["found_rate"], photos
+    assert photos["precision"] >= FLOORS["photos"]["precision"], photos
+    assert photos["centre_err_px"]["median"] <= FLOORS["photos"]["centre_err_median_px"], photos
+
+
+def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
+    val = surgery["surgery-cataract/val"]
+    assert val["images"] == 26
+    assert val["found_rate"] >= FLOORS["surgery"]["found_rate"], val
+    assert val["precision"] >= FLOORS["surgery"]["precision"], val
+    jitter = surgery["surgery-cataract/sequence"]["jitter_px"]
+    assert jitter["median"] is not None and jitter["median"] <= FLOORS["surgery"]["jitter_median_px"], jitter
+
+
+#: measured (this model, these settings): photos val found 0.625, precision 0.667, centre error median 1.32 px;
+#: surgery val found 0.923, precision 0.960, sequence jitter median 13.2 px. Floors guard against regressions;
+#: the issue's targets (0.90 / 0.98 / 1.5 px and 0.95 / 0.99 / 0.5 px) are not met yet.
+FLOORS: dict[str, dict[str, float]] = {
+    "photos": {"found_rate": 0.56, "precision": 0.6, "centre_err_median_px": 2.0},
+    "surgery": {"found_rate": 0.84, "precision": 0.9, "jitter_median_px": 16.0},
+}
