@@ -89,9 +89,10 @@ def agent_body(args: argparse.Namespace) -> int:
 TOOLS = {"ip": "iproute2", "openssl": "openssl"}
 
 
-def ensure_tools() -> None:
-    """CI is a fresh root machine: install iproute2 / openssl with apt if (and only if) missing."""
-    missing = [pkg for tool, pkg in TOOLS.items() if shutil.which(tool) is None]
+def ensure_tools(extra: dict[str, str] | None = None) -> None:
+    """CI is a fresh root machine: install iproute2 / openssl (and ``extra``: command -> Debian package, such
+    as ``{"nft": "nftables"}``) with apt if (and only if) missing."""
+    missing = [pkg for tool, pkg in {**TOOLS, **(extra or {})}.items() if shutil.which(tool) is None]
     if not missing:
         return
     if os.geteuid() != 0 or shutil.which("apt-get") is None:

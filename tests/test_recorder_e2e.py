@@ -37,6 +37,8 @@ from tests.test_detect_onnx import const_model, yolov8_output
 
 PY = sys.executable
 KEYS = Keys()
+# the recorder writes .rrd files without Rerun's footer by design (RecorderConfig.rrd_footer): RrdReader says so
+pytestmark = pytest.mark.filterwarnings("ignore:RRD file has no footer")
 MSGPACK = "application/msgpack;irisnav."
 
 

@@ -3,7 +3,8 @@ certificate and firewall commands, access control naming the cell, staggered cer
 30 days ahead, and an e-stop that is never given up on.
 
 Limits: these run the documented commands literally where they can run here (make-certs.sh, the status
-command loop); the netns lab run of the documented nftables rules and of systemd users is not done here."""
+command loop); the documented nftables rules are applied literally in the netns lab by
+tests/test_redteam_firewall.py; systemd's users are not run here."""
 
 from __future__ import annotations
 
@@ -63,10 +64,12 @@ def test_the_documented_certificate_command_covers_localhost(tmp_path: Path) -> 
 
 
 def test_the_documented_firewall_keeps_loopback_and_operator_consoles() -> None:
+    """The text of the rules (what they let through is tested in the lab: tests/test_redteam_firewall.py)."""
     nft = README[README.index("table inet irisnav"):]
     nft = nft[:nft.index("```")]
     accept_lo = nft.index('iif "lo" accept') if 'iif "lo" accept' in nft else nft.index("iif lo accept")
-    assert accept_lo < nft.index("tcp dport 7447 drop")
+    assert accept_lo < nft.index("tcp dport 7447")
+    assert "policy drop" in nft, "what is not let in is dropped"
     assert "consoles" in nft.lower() or "operator" in nft.lower()
 
 

@@ -2,13 +2,25 @@
 
 The closed-loop graph of deploy/local.toml (a router, capture rendering what the simulated UR5e's camera sees,
 detect, fit, pose, the arm, enabled, and the recorder writing both an .rrd and an .mcap file) runs for
-``--minutes`` with the camera at ``--fps`` (the demo's camera runs at 20 frames/s: the soak drives it harder).
-It prints, per process, the resident memory (RSS) after the first minute and at the end and its growth; the
+``--minutes`` with the camera at ``--fps`` (the demo's camera runs at 20 frames/s: the soak drives it harder; the
+report says how many eye poses a second the graph actually delivered: on a 2-core machine the closed-loop renderer,
+sharing the CPU with detect, fit and the recorder, delivers ~15 frames/s, whatever ``--fps`` asks).
+It prints, per process, the resident memory (RSS) when the graph is up, after the warm-up and at the end; the
 capture -> eye pose latency p99 in the first and in the last minute; and the recorder's counts per key against
 what the services say they published (their final counters), so a message the recorder lost shows.
 
 Targets (issue 12): RSS growth < 50 MB per process over 10 minutes, last-minute p99 within 20 % of the first,
 no message lost by the recorder.
+
+Warm-up. Every process grows for a while before it levels, as the allocator's arenas and its libraries' buffers
+fill (Zenoh, onnxruntime, OpenCV, in the recorder Rerun's batcher and encoder threads): in a 10-minute soak on 2
+cores, detect +122 MB, fit +104 MB, the recorder +113 MB in the first minute, then each under 5 MB in the next
+nine. That is not a leak, so the growth is measured from the end of the first minute (``WARM_UP_S``; half the
+run if it is shorter than two minutes), and not hidden: the report shows RSS when the graph is up, after the
+warm-up and at the end, the warm-up's own growth and the last minute's. A run shorter than 10 minutes
+extrapolates its growth after the warm-up to 10 minutes, linearly. What once grew without bound in the recorder
+(Rerun's footer manifest, ~30 MB a minute) is off (services/recorder/viewer.py); tests/test_recorder_memory.py
+checks the recorder's own path in process.
 """
 
 from __future__ import annotations
@@ -40,6 +52,8 @@ STAGES = ("detect", "fit", "pose", "arm")
 #: last one may leave after the recorder's subscription is gone)
 COUNTED = ("image", "camera_info", "truth", "regions", "iris", "eye", "arm/target", "arm/state")
 TARGET_GROWTH_MB = 50.0
+#: growth is measured after this (see the module's doc)
+WARM_UP_S = 60.0
 TARGET_P99_RATIO = 1.2
 
 
@@ -76,6 +90,22 @@ class Observed:
     def arm_enabled(self) -> bool:
         with self.lock:
             return self.arm is not None and self.arm.enabled
+
+
+def rss_at(series: list[tuple[float, float]], t: float) -> float:
+    """The first sample at or after ``t`` s (the last one if none is)."""
+    return next((mb for ts, mb in series if ts >= t), series[-1][1])
+
+
+def rss_figures(series: list[tuple[float, float]], warm_up_s: float, t_end: float) -> dict[str, float]:
+    """RSS when the graph is up, after the warm-up and at the end (MB); the warm-up's growth, the growth after it
+    (and per 10 minutes) and the last minute's."""
+    up, warm, end = series[0][1], rss_at(series, warm_up_s), series[-1][1]
+    last_min = rss_at(series, max(warm_up_s, t_end - 60.0))
+    return {"rss_up_mb": round(up, 1), "rss_start_mb": round(warm, 1), "rss_end_mb": round(end, 1),
+            "warm_up_growth_mb": round(warm - up, 1), "growth_mb": round(end - warm, 1),
+            "growth_mb_per_10min": round((end - warm) * 600.0 / max(1.0, t_end - warm_up_s), 1),
+            "last_minute_growth_mb": round(end - last_min, 1)}
 
 
 def final_counters(log: Path) -> dict[str, int]:
@@ -159,18 +189,13 @@ def soak(minutes: float, fps: float, work: Path, sample_s: float = 2.0) -> dict[
     lat = [(t - t0, ms) for t, ms in obs.latencies]
     first = [ms for t, ms in lat if t <= 60.0]
     last = [ms for t, ms in lat if t >= t_end - 60.0]
-    procs_out = {}
-    for name, series in rss.items():
-        after_1min = [mb for t, mb in series if t >= min(60.0, t_end / 2)]
-        start_mb = after_1min[0] if after_1min else series[0][1]
-        procs_out[name] = {"rss_start_mb": round(start_mb, 1), "rss_end_mb": round(series[-1][1], 1),
-                           "growth_mb": round(series[-1][1] - start_mb, 1),
-                           "growth_mb_per_10min": round((series[-1][1] - start_mb) * 600.0 /
-                                                        max(1.0, t_end - min(60.0, t_end / 2)), 1)}
+    warm_up_s = min(WARM_UP_S, t_end / 2)
+    procs_out = {name: rss_figures(series, warm_up_s, t_end) for name, series in rss.items()}
     p99_first, p99_last = pct(first, 99)["p99"], pct(last, 99)["p99"]
     lost = {t: published.get(t, 0) - recorded.get(t, 0) for t in COUNTED if published.get(t, 0)}
     return {
-        "minutes": round(t_end / 60.0, 2), "fps": fps, "eye_poses": len(lat),
+        "minutes": round(t_end / 60.0, 2), "fps": fps, "eye_poses": len(lat), "warm_up_s": round(warm_up_s, 1),
+        "eye_poses_per_s": round(len(lat) / max(t_end, 1e-9), 1),
         "processes": procs_out,
         "latency_ms": {"first_minute_p50": pct(first, 50)["p50"], "first_minute_p99": p99_first,
                        "last_minute_p50": pct(last, 50)["p50"], "last_minute_p99": p99_last},
@@ -183,10 +208,15 @@ def soak(minutes: float, fps: float, work: Path, sample_s: float = 2.0) -> dict[
 
 
 def report(fig: dict[str, Any]) -> str:
-    rows = [[n, p["rss_start_mb"], p["rss_end_mb"], p["growth_mb"], p["growth_mb_per_10min"]]
-            for n, p in sorted(fig["processes"].items())]
-    out = table(f"irisnav bench soak: {fig['minutes']} min at {fig['fps']:g} frames/s, {fig['eye_poses']} eye poses",
-                ["process", "RSS after 1 min (MB)", "RSS at end (MB)", "growth (MB)", "growth per 10 min"], rows)
+    cols = ("rss_up_mb", "warm_up_growth_mb", "rss_start_mb", "rss_end_mb", "growth_mb", "growth_mb_per_10min",
+            "last_minute_growth_mb")
+    rows = [[n, *(f"{p[c]:.1f}" for c in cols)] for n, p in sorted(fig["processes"].items())]
+    warm = f"{fig['warm_up_s']:g} s"
+    out = table(f"irisnav bench soak: {fig['minutes']} min, camera asked for {fig['fps']:g} frames/s, "
+                f"{fig['eye_poses']} eye poses ({fig.get('eye_poses_per_s', 0):g} a second: what the graph kept up "
+                f"with); RSS in MB, growth measured after a warm-up of {warm}",
+                ["process", "RSS up", "warm-up", f"RSS at {warm}", "RSS at end", "growth", "per 10 min",
+                 "last min"], rows)
     lat = fig["latency_ms"]
     out += (f"\ncapture -> eye pose latency: first minute p50 {lat['first_minute_p50']} ms, p99 "
             f"{lat['first_minute_p99']} ms; last minute p50 {lat['last_minute_p50']} ms, p99 "
@@ -196,7 +226,9 @@ def report(fig: dict[str, Any]) -> str:
             if t in rec["published"] or t in rec["recorded"]]
     out += "\n" + table("recorder against what was published", ["topic", "published", "recorded", "lost"], rows)
     c = rec["counters"]
-    out += f"\nrecorder: dropped.tap {c.get('dropped.tap', 0)}, rerun.skipped.image {c.get('rerun.skipped.image', 0)}"
+    dropped = sum(v for k, v in c.items() if k.startswith("rerun.dropped."))
+    out += (f"\nrecorder: dropped.tap {c.get('dropped.tap', 0)}, tap.peak_bytes {c.get('tap.peak_bytes', 0)}, "
+            f"rerun.skipped.image {c.get('rerun.skipped.image', 0)}, rerun.dropped.* {dropped}")
     t = fig["targets"]
     out += (f"\ntargets: RSS growth < {TARGET_GROWTH_MB:g} MB / 10 min {'met' if t['rss_growth_ok'] else 'MISSED'}; "
             f"last-minute p99 within 20 % of the first {'met' if t['p99_ok'] else 'MISSED'}; "

@@ -1,9 +1,12 @@
 """Machines as Linux network namespaces, for the distributed tests and ``irisnav bench faults``.
 
 A :class:`NetLab` is a small private network: one namespace holds a bridge (the switch), and each
-machine is a namespace with one veth link to it (``eth0``, address ``10.200.0.<n>/24``). Nothing is
-created in, routed to or bridged with the host's own network namespace, so all traffic stays
-inside the lab. Cutting a machine's cable is ``link(name, up=False)``.
+machine is a namespace with one veth link to it (``eth0``, address ``10.200.0.<n>/24``, or the
+lab's own ``subnet`` and a chosen host number: a lab can be given a site's addressing, such as the
+OR network of deploy/README.md). Nothing is created in, routed to or bridged with the host's own
+network namespace, so all traffic stays inside the lab. Cutting a machine's cable is
+``link(name, up=False)``; ``route`` makes another subnet on the same switch reachable (a machine
+outside the OR network); ``run`` runs a command inside a machine and waits for it.
 
 Namespace names carry the creating process' PID (``irn<pid>x<random>-<machine>``): a lab deletes
 its own namespaces when closed, and a new lab first deletes those left by processes that no longer
@@ -70,6 +73,14 @@ def remove_stale_namespaces() -> list[str]:
     return removed
 
 
+def _check_subnet(subnet: str) -> str:
+    """``a.b.c``: the first three octets of a /24."""
+    parts = subnet.split(".")
+    if len(parts) != 3 or not all(p.isdigit() and 0 <= int(p) <= 255 for p in parts):
+        raise NetnsError(f"subnet {subnet!r} is not the first three octets of a /24 (such as 10.200.0)")
+    return subnet
+
+
 @dataclass(frozen=True)
 class Machine:
     name: str
@@ -81,9 +92,10 @@ class Machine:
 class NetLab:
     """A switch namespace and machine namespaces joined to it; closed, it removes them all."""
 
-    def __init__(self) -> None:
+    def __init__(self, subnet: str = SUBNET) -> None:
         check_can_build()
         remove_stale_namespaces()
+        self.subnet = _check_subnet(subnet)
         self.prefix = f"irn{os.getpid()}x{secrets.token_hex(3)}"
         self.machines: dict[str, Machine] = {}
         self.procs: list[subprocess.Popen[bytes]] = []
@@ -103,13 +115,20 @@ class NetLab:
         ip("-n", ns, "link", "set", "lo", "up")
         return ns
 
-    def add(self, name: str) -> Machine:
-        """A new machine on the switch, with the next address of 10.200.0.0/24."""
+    def add(self, name: str, host: int | None = None, subnet: str | None = None) -> Machine:
+        """A new machine on the switch, address ``<subnet>.<host>/24``: by default the lab's subnet
+        (10.200.0) and the next host number."""
         if name in self.machines:
             raise NetnsError(f"machine {name!r} exists already")
         n = len(self.machines) + 1
+        h = n if host is None else host
+        if not 1 <= h <= 254:
+            raise NetnsError(f"host number {h} of machine {name!r} is not in 1..254")
+        addr = f"{_check_subnet(subnet or self.subnet)}.{h}"
+        if any(other.ip == addr for other in self.machines.values()):
+            raise NetnsError(f"address {addr} of machine {name!r} is taken")
         ns = self._add_ns(name)
-        m = Machine(name, ns, f"{SUBNET}.{n}")
+        m = Machine(name, ns, addr)
         port = f"port{n}"
         ip("link", "add", m.ifname, "netns", ns, "type", "veth", "peer", "name", port, "netns", self.switch)
         ip("-n", self.switch, "link", "set", port, "master", "br0", "up")
@@ -117,6 +136,19 @@ class NetLab:
         ip("-n", ns, "link", "set", m.ifname, "up")
         self.machines[name] = m
         return m
+
+    def route(self, name: str, cidr: str) -> None:
+        """Reach ``cidr`` (another subnet on the same switch) directly from machine ``name``."""
+        m = self.machines[name]
+        ip("-n", m.ns, "route", "add", cidr, "dev", m.ifname)
+
+    def run(self, name: str, argv: Sequence[str], timeout_s: float = 60.0,
+            input_text: str | None = None) -> subprocess.CompletedProcess[str]:
+        """Run ``argv`` inside machine ``name`` and wait for it (killed after ``timeout_s``:
+        ``subprocess.TimeoutExpired``); its output is captured as text."""
+        m = self.machines[name]
+        return subprocess.run(["ip", "netns", "exec", m.ns, *argv], capture_output=True, text=True,
+                              timeout=timeout_s, input=input_text)
 
     def link(self, name: str, up: bool) -> None:
         """Plug in (``up``) or pull out the machine's network cable."""

@@ -15,6 +15,11 @@ from services.common.errors import BadInput
 class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     #: Rerun recording to write ("" = none)
     rrd: str = ""
+    #: end the .rrd with Rerun's footer (a manifest of every chunk, for random access). Off by default: the SDK
+    #: keeps that manifest in memory until the file is closed, ~2 KB per chunk, about 30 MB a minute at 60
+    #: frames/s, without bound over a long operation. The file without it is the same recording, read by the viewer
+    #: and ``rerun rrd``; ``irisnav log repair FILE.rrd`` writes an indexed copy afterwards.
+    rrd_footer: bool = False
     #: replayable log of every message's exact bytes ("" = none)
     mcap: str = ""
     #: > 0: start a Rerun gRPC server (the Rerun CLI, no window) on this port and stream to it

@@ -5,7 +5,9 @@ counts, and the time span (recorder receive times).
 its summary/footer (``FILE.mcap`` or ``FILE.rrd``) as a complete file, ``FILE.repaired.<ext>`` by
 default. Both are readable as they are (``irisnav log info``, ``irisnav replay`` and the Rerun viewer
 read up to the last complete message); the repaired copy is for tools that want an index, such as
-``rerun.chunk.RrdReader``.
+``rerun.chunk.RrdReader``. The recorder writes every .rrd without Rerun's footer (its manifest would
+grow in memory for the whole run: ``rrd_footer`` in the recorder's settings), so this is also how a
+recording gets its index after the operation.
 """
 
 from __future__ import annotations

@@ -28,6 +28,8 @@ from services.recorder.config import RecorderConfig
 from services.recorder.core import Entity
 
 ALERT_MODES = {"stopped", "estop", "fault", "disconnected"}
+#: services whose health changes are followed (the name is the message's own: bounded, so names cannot fill memory)
+MAX_SERVICES = 256
 WATCHED_COUNTERS = ("rejected.", "dropped.")
 
 
@@ -97,6 +99,9 @@ class SceneNode:
         return [core.text(f"arm {msg.mode}{limit}", level)]
 
     def _health_change(self, msg: Health) -> list[Entity]:
+        if msg.service not in self._health and len(self._health) >= MAX_SERVICES:
+            self.counters["health.untracked"] += 1
+            return []
         state, counters = self._health.get(msg.service, ("running", {}))
         self._health[msg.service] = (msg.state, dict(msg.counters))
         out: list[Entity] = []

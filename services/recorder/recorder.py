@@ -39,6 +39,9 @@ from services.recorder.node import SceneNode
 
 log = logging.getLogger("irisnav.recorder")
 
+#: keys whose first undecodable message is said (beyond, only counted: the set must not grow without bound)
+MAX_WARNED_KEYS = 1024
+
 
 @dataclass
 class Tapped:
@@ -161,7 +164,7 @@ class Recorder:
 
     def _rejected(self, item: Tapped, exc: DecodeError) -> None:
         self.counters[f"rejected.{exc.reason}"] += 1
-        if item.key in self._warned:
+        if item.key in self._warned or len(self._warned) >= MAX_WARNED_KEYS:
             return
         self._warned.add(item.key)
         line = f"cannot decode a message on {item.key} ({item.encoding}): {exc}; recorded as raw bytes"

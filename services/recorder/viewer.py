@@ -1,6 +1,12 @@
 """Rerun outputs: the recording stream with its sinks (an .rrd file, the loopback-bound live server
 of :mod:`services.recorder.rerun_tool`, an already running viewer) and the default blueprint. The
-SDK itself writes nothing but the chosen outputs."""
+SDK itself writes nothing but the chosen outputs.
+
+Memory: the SDK holds what is logged only until its batcher hands it to the sinks (a few MB in
+flight), except for one thing that grows for the life of a file sink: the footer's manifest of every
+chunk written (~2 KB per chunk; the batcher cuts one chunk per entity, ~36 of them, every 200 ms, and
+each explicit flush cuts more: ~30 MB a minute at 60 frames/s). The recorder therefore writes the
+.rrd without a footer unless ``rrd_footer`` asks for it; ``irisnav log repair`` adds one later."""
 
 from __future__ import annotations
 
@@ -60,7 +66,12 @@ def open_recording(cfg: RecorderConfig, server: subprocess.Popen[bytes] | None) 
     """
     sinks: list[rr.FileSink | rr.GrpcSink] = []
     if cfg.rrd:
-        sinks.append(rr.FileSink(str(check_writable(cfg.rrd, "rrd file"))))
+        # the footer's chunk manifest would grow in memory for the whole run (RecorderConfig.rrd_footer)
+        sinks.append(rr.FileSink(str(check_writable(cfg.rrd, "rrd file")), write_footer=cfg.rrd_footer))
+        if not cfg.rrd_footer:
+            log.info("%s is written without Rerun's footer (its chunk manifest would grow in memory for the whole "
+                     "run; rrd_footer=true to write it): `irisnav log repair %s` makes an indexed copy",
+                     cfg.rrd, cfg.rrd)
     if server is not None:
         sinks.append(rr.GrpcSink(server_url(cfg)))
     if cfg.viewer_url:
@@ -77,7 +88,8 @@ def open_recording(cfg: RecorderConfig, server: subprocess.Popen[bytes] | None) 
 
 
 def close_recording(rec: rr.RecordingStream) -> None:
-    """Flush everything logged and finish the file sink (its footer makes the .rrd indexable)."""
+    """Flush everything logged and finish the file sink (with ``rrd_footer``, its footer makes the .rrd
+    indexable)."""
     try:
         rec.flush(timeout_sec=CLOSE_TIMEOUT_S)
     except RuntimeError as exc:  # a viewer that went away; the file sink is flushed all the same
