@@ -172,28 +172,28 @@ def working_channel(crop: Image, darkest: Image, box: BoxPx) -> Image:
     """Of the darkest channel (the default) and the three colour channels, the one in which the ring just
     outside the box's inscribed circle (the sclera beside the iris) is brightest against the ring inside it
     (the iris), relative to the outside: the red channel for a blue iris on a reddish sclera, the darkest one
-    for a brown iris on a white sclera. Only the lateral sectors count (lids cover the top and bottom)."""
+    for a brown iris on a white sclera. Only the lateral sectors count (lids cover the top and bottom); another
+    channel must be clearly (0.02) better than the darkest."""
     cx, cy = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
     r = max(box[2] - box[0], box[3] - box[1]) / 2.0
     t = np.radians(np.concatenate([np.linspace(-35, 35, 15), np.linspace(145, 215, 15)]))
-    inner, outer = np.array([0.65, 0.75, 0.85]) * r, np.array([1.12, 1.22, 1.32]) * r
+    radii = np.array([0.65, 0.75, 0.85, 1.12, 1.22, 1.32]) * r
+    xs = (cx + np.outer(radii, np.cos(t))).astype(np.float32)
+    ys = (cy + np.outer(radii, np.sin(t))).astype(np.float32)
     h, w = darkest.shape[:2]
-
-    def ring(img: Image, radii: NDArray[np.float64]) -> float:
-        xs = (cx + np.outer(radii, np.cos(t))).astype(np.float32)
-        ys = (cy + np.outer(radii, np.sin(t))).astype(np.float32)
-        v = cv2.remap(img, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
-        v = v[v >= 0] if v.dtype != np.uint8 else v[(xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)]
-        return float(np.median(v)) if v.size else math.nan
-
-    best, best_score = darkest, -math.inf
-    for img in (darkest, crop[:, :, 0], crop[:, :, 1], crop[:, :, 2]):
-        img = np.ascontiguousarray(img)
-        i, o = ring(img, inner), ring(img, outer)
-        score = (o - i) / max(o, 32.0)
-        if math.isfinite(score) and score > best_score + 0.02:  # another channel must be clearly better
-            best, best_score = img, score
-    return best
+    inside = ((xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1))
+    if not inside[:3].any() or not inside[3:].any():
+        return darkest
+    bgr = cv2.remap(crop, xs, ys, cv2.INTER_LINEAR).astype(np.float64)  # 6 x 30 x 3
+    dark = cv2.remap(darkest, xs, ys, cv2.INTER_LINEAR).astype(np.float64)[:, :, None]
+    v = np.concatenate([dark, bgr], axis=2)  # channel 0: darkest, 1-3: B, G, R
+    i = np.array([np.median(v[:3][inside[:3]][:, c]) for c in range(4)])
+    o = np.array([np.median(v[3:][inside[3:]][:, c]) for c in range(4)])
+    score = (o - i) / np.maximum(o, 32.0)
+    best = int(np.argmax(score))
+    if best == 0 or score[best] < score[0] + 0.02:
+        return darkest
+    return np.ascontiguousarray(crop[:, :, best - 1])
 
 
 # ------------------------------------------------------------------------------------ input checks
