@@ -16,7 +16,6 @@ cv2.setNumThreads(1)
 
 from irisnav.tools.procs import free_port, stop  # noqa: E402
 
-
 #: test modules that start process graphs, network namespaces or training, or track whole real sequences:
 #: ``make test-fast`` (``-m "not slow"``) leaves them out
 SLOW_MODULES = ("test_distributed_", "test_closed_loop_e2e", "test_recorder_e2e", "test_e2e_arm",
