@@ -19,10 +19,15 @@
    along lid margins does not). If nothing is found with it, the fit is retried without it at
    half the confidence (the sclera box may be wrong).
 
-The refinement starts from the coarse ellipse and from the ellipse inscribed in the box; the
-better-supported result wins. Search windows are sized from the box, so the pupil edge (well
-inside the limbus) is not searched. The working image is the darkest colour channel, in which
-the sclera stays bright while the iris and the skin darken.
+The refinement starts from a video's last fit, the coarse ellipse, the ellipse inscribed in the box and,
+when none of those is well supported, an integro-differential limbus search; the better-supported result that
+fills the detector's box wins (box agreement also scales the confidence, and a fit under ``min_confidence``
+is reported as not found: lost rather than wrong). Search windows are sized from the box, so the pupil edge
+(well inside the limbus) is not searched; edges outside the eye opening's band (lid margins, drape edges) are
+left out; a large iris is fitted at a working scale. The working image is the darkest colour channel, in which
+the sclera stays bright while the iris and the skin darken, unless another channel shows the iris clearly
+darker against the sclera beside it (a blue iris on a reddish sclera: red). The whiteness weights of step 2
+are a setting, off by default: real scleras in shadow, warm or microscope light are seldom white.
 
 Coordinates returned are full-frame pixels, origin at the top-left pixel's centre.
 """
