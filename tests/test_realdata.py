@@ -134,3 +134,28 @@ def test_shipped_annotations_are_complete_and_looked_at(name: str) -> None:
     for e in ann.entries:
         assert e.limbus is None or 0.4 < e.limbus.b / e.limbus.a <= 1.0
         assert ann.resolve(e.image).exists(), e.image
+
+
+def test_eval_figures_count_found_precision_errors_and_jitter() -> None:
+    from irisnav.evalreal import Scored, figures
+    from irisnav.realdata import Entry
+
+    truth = Ellipse(100, 100, 40, 40, 0)
+    entries = [Entry(image=f"f{i}.png", limbus=truth, checked=True) for i in range(5)]
+    entries.append(Entry(image="nolimbus.png", limbus=None, checked=True))
+    scored = [
+        Scored(entries[0], True, Ellipse(101, 100, 40, 40, 0), 0.9),  # found, 1 px
+        Scored(entries[1], True, Ellipse(103, 104, 41, 41, 0), 0.8),  # found, 5 px
+        Scored(entries[2], True, Ellipse(130, 100, 40, 40, 0), 0.4),  # tracked but wrong: 30 px > 0.25 r
+        Scored(entries[3], False, Ellipse(100, 100, 40, 40, 0), 0.01),  # right but not tracked (lost)
+        Scored(entries[4], False, None, 0.0),  # nothing
+        Scored(entries[5], True, Ellipse(50, 50, 10, 10, 0), 0.3),  # tracked where no limbus shows
+    ]
+    f = figures(scored, moves=[0.2, 0.4, 10.0])
+    assert (f["images"], f["with_limbus"], f["tracked"], f["found"]) == (6, 5, 4, 2)
+    assert f["found_rate"] == pytest.approx(2 / 5) and f["precision"] == pytest.approx(2 / 4)
+    assert f["tracked_without_limbus"] == 1
+    assert f["centre_err_px"]["median"] == pytest.approx(5.0)  # of 1, 5, 30 (tracked, with a limbus)
+    assert f["jitter_px"]["median"] == pytest.approx(0.4)
+    assert f["confidence"]["right"]["n"] == 3 and f["confidence"]["right"]["min"] == pytest.approx(0.01)
+    assert f["confidence"]["wrong"]["max"] == pytest.approx(0.4)
