@@ -64,9 +64,11 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_jump_mm: float = 25.0
     max_jump_deg: float = 10.0
     # target motion per unit time: a new target may be at most max_jump + rate * age from every target accepted
-    # in the last target_rate_window_s (so small steps cannot add up to a large, fast move)
-    max_target_speed_mm_s: float = 60.0
-    max_target_rate_deg_s: float = 25.0
+    # in the last target_rate_window_s (so small steps cannot add up to a large, fast move). Above what a
+    # followed eye needs (20 deg/s of eye rotation moves the target ~73 mm/s at 210 mm): a legitimate target
+    # refused here falls behind and the next one is a jump, which holds the arm until a new enable
+    max_target_speed_mm_s: float = 150.0
+    max_target_rate_deg_s: float = 40.0
     target_rate_window_s: float = 2.0
     # the camera's optical axis (base frame) within max_camera_tilt_deg of camera_axis_base, for targets and
     # every command
