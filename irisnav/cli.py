@@ -11,16 +11,16 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "router": ("irisnav.router", "main", "run a Zenoh router (no zenohd binary needed)"),
     "up": ("irisnav.launcher", "main", "start a process graph (deploy/*.toml), supervise it, stop it cleanly"),
     "demo": ("irisnav.demo", "main", "run the demo graph for a bounded time and print a summary"),
-    "render": ("irisnav.synth.cli", "main", "render a synthetic eye scene: SCENE.mp4, camera.yaml, truth.jsonl"),
+    "render": ("irisnav.render", "main", "render a synthetic eye scene: SCENE.mp4, camera.yaml, truth.jsonl"),
     "track": ("irisnav.track", "main", "track the iris in a video: one JSON line per frame"),
     "annotate": ("irisnav.annotate", "main", "annotate real eye images (limbus, iris and eye boxes) with overlays"),
     "eval": ("irisnav.evaluate", "main", "the paper's accuracy tables on rendered protocols"),
     "bench": ("irisnav.bench", "main", "benchmarks: transport, pipeline, arm"),
-    "train-detector": ("services.detect.training.cli", "main", "train, evaluate and export the YOLO detector"),
+    "train-detector": ("irisnav.training.cli", "main", "train, evaluate and export the YOLO detector"),
     "status": ("irisnav.status", "main", "which services are alive, their rates; stop the arm from anywhere"),
     "deploy": ("irisnav.deploy", "main", "show a multi-machine graph's services and their command lines"),
     "replay": ("services.recorder.replay", "main", "publish a recorded MCAP log again"),
-    "log": ("services.recorder.loginfo", "main", "inspect a recorded MCAP log (log info LOG.mcap)"),
+    "log": ("irisnav.loginfo", "main", "inspect a recorded MCAP log (log info LOG.mcap)"),
 }
 
 

@@ -26,7 +26,6 @@ import numpy as np
 
 from irisnav.bench.stats import table, write_json
 from irisnav.inproc import InprocGraph, Stage
-from irisnav.synth import Truth, get_scene
 from irisnav.tools.progress import Progress
 from schemas import EyePose, IrisFit
 from services.capture.config import CaptureConfig
@@ -40,6 +39,7 @@ from services.fit.config import FitConfig
 from services.fit.node import FitNode
 from services.pose.config import PoseConfig
 from services.pose.node import PoseNode
+from services.sim import Truth, get_scene
 
 LOST_PX = 30.0
 FLIP_DEG = 10.0

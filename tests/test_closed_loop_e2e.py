@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from irisnav.bench.arm import closed_loop_processes, measure_steps, run_closed_loop, run_stats
-from irisnav.synth.scenes import EyeSteps, get_arm_scenario
 from schemas import ArmState
+from services.sim.scenes import EyeSteps, get_arm_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "arm640short"

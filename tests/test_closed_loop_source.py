@@ -7,20 +7,20 @@ import math
 import numpy as np
 import pytest
 
-from irisnav.synth.model import rot_x, rot_y, rot_z
-from irisnav.synth.scenes import (
-    ARM_SCENARIOS,
-    SCENES,
-    EyeSteps,
-    EyeSweep,
-    get_arm_scenario,
-)
 from schemas import ArmState, Header, Pose, Quaternion, Vector3
 from services.arm.core import matrix_from_quat, pose_to_msg
 from services.arm.sim import HOME_Q, forward_kinematics
 from services.capture.closedloop import ArmFollowingSource, BadPose, invert, pose_matrix, rig_pose
 from services.capture.sources import ArmFollower, open_source
 from services.common.errors import BadInput
+from services.sim.model import rot_x, rot_y, rot_z
+from services.sim.scenes import (
+    ARM_SCENARIOS,
+    SCENES,
+    EyeSteps,
+    EyeSweep,
+    get_arm_scenario,
+)
 
 HOME_CAM = forward_kinematics(np.array(HOME_Q))  # the sim's camera (hand-eye = identity): looking straight down
 

@@ -11,13 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
+from irisnav.training.cli import EVAL_SEED, held_out, run_eval
+from irisnav.training.data import synth_sample
+from irisnav.training.realcheck import check_real
 from schemas import Header, RawImage, Regions
 from services.detect.config import SHIPPED_MODEL, DetectConfig
 from services.detect.core import Detector
 from services.detect.node import DetectNode, open_detector
-from services.detect.training.cli import EVAL_SEED, held_out, run_eval
-from services.detect.training.data import synth_sample
-from services.detect.training.realcheck import check_real
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-eyes"
 
@@ -51,7 +51,7 @@ def test_shipped_model_on_held_out_synthetic_frames(detector: Detector) -> None:
 
 
 def test_shipped_model_through_the_node_on_a_1080p_scene(detector: Detector) -> None:
-    from irisnav.synth.scenes import get_scene
+    from services.sim.scenes import get_scene
 
     img, truth = get_scene("shadow1080").render(150)
     assert truth.iris_box is not None
@@ -82,7 +82,7 @@ def test_small_far_eye_is_found_by_zooming_in(detector: Detector) -> None:
     """far1080: a 64 px iris in a 1920x1080 frame is 11 px after the letterbox, and the full-frame pass boxes only
     the eye; the second pass on a window around the eye finds the iris (measured: 20 of 20 frames, centre
     within 2 px). Without the zoom the iris box is missing or too loose for the fit."""
-    from irisnav.synth.scenes import get_scene
+    from services.sim.scenes import get_scene
 
     img, truth = get_scene("far1080").render(100)
     assert truth.iris_box is not None

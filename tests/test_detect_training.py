@@ -1,4 +1,4 @@
-"""services.detect.training: loss pieces, assignment, metrics, data set and augmentation, and a
+"""irisnav.training: loss pieces, assignment, metrics, data set and augmentation, and a
 few-step smoke train + ONNX export read back by the runtime (the only place tests import torch)."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch  # noqa: E402  (the [train] extra, installed in this project's venv)
 
+from irisnav.training.data import NO_AUGMENT, Augment, augment, batches, load_set, render_set, to_square
+from irisnav.training.evaluate import average_precision, evaluate
 from services.detect.core import Detection, Detector
-from services.detect.training.data import NO_AUGMENT, Augment, augment, batches, load_set, render_set, to_square
-from services.detect.training.evaluate import average_precision, evaluate
 
 
 def toy_sample(rng: np.random.Generator, size: int) -> tuple[np.ndarray, list[tuple[int, float, float, float, float]]]:
@@ -31,7 +31,7 @@ def toy_sample(rng: np.random.Generator, size: int) -> tuple[np.ndarray, list[tu
 
 
 def test_ciou_and_iou() -> None:
-    from services.detect.training.loss import box_iou
+    from irisnav.training.loss import box_iou
 
     a = torch.tensor([[0.0, 0.0, 10.0, 10.0]])
     assert float(box_iou(a, a, ciou=True)[0]) == pytest.approx(1.0, abs=1e-5)
@@ -41,8 +41,8 @@ def test_ciou_and_iou() -> None:
 
 
 def test_task_aligned_assignment_picks_cells_inside_the_box() -> None:
-    from services.detect.training.loss import assign
-    from services.detect.training.model import anchor_points
+    from irisnav.training.loss import assign
+    from irisnav.training.model import anchor_points
 
     pts, strides = anchor_points((64, 64))
     px = pts * strides[:, None]
@@ -61,8 +61,8 @@ def test_task_aligned_assignment_picks_cells_inside_the_box() -> None:
 
 
 def test_a_box_smaller_than_a_cell_still_gets_a_positive() -> None:
-    from services.detect.training.loss import assign
-    from services.detect.training.model import anchor_points
+    from irisnav.training.loss import assign
+    from irisnav.training.model import anchor_points
 
     pts, strides = anchor_points((64, 64))
     px = pts * strides[:, None]
@@ -137,9 +137,9 @@ def test_render_set_writes_once_and_reuses(tmp_path: Path) -> None:
 
 
 def test_smoke_train_and_export_read_back_by_the_runtime(tmp_path: Path) -> None:
-    from services.detect.training.export import export_onnx, max_export_error
-    from services.detect.training.model import TINY
-    from services.detect.training.train import TrainConfig, train
+    from irisnav.training.export import export_onnx, max_export_error
+    from irisnav.training.model import TINY
+    from irisnav.training.train import TrainConfig, train
 
     ds = render_set(tmp_path / "set", 16, 64, seed=1, fn=toy_sample, workers=1)
     fixed = next(batches(ds, 8, np.random.default_rng(0), NO_AUGMENT))
@@ -159,7 +159,7 @@ def test_smoke_train_and_export_read_back_by_the_runtime(tmp_path: Path) -> None
 def test_cli_smoke_trains_exports_evaluates_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import json
 
-    from services.detect.training.cli import main
+    from irisnav.training.cli import main
 
     assert main(["--smoke", "--out", str(tmp_path), "--cache", str(tmp_path / "cache")]) == 0
     report = json.loads((tmp_path / "irisnav_yolo.json").read_text())

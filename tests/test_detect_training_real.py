@@ -13,22 +13,22 @@ import numpy as np
 import pytest
 
 from irisnav.realdata import visible_iris_box
+from irisnav.training.real import RealEye, RealSampler, feather, load_real_eyes, place, real_sample
 from services.common.geometry import Ellipse
 from services.detect.config import SHIPPED_MODEL
-from services.detect.training.real import RealEye, RealSampler, feather, load_real_eyes, place, real_sample
 
 
 def test_warm_start_reproduces_the_shipped_model() -> None:
-    from services.detect.training.model import Detector, ModelSpec
-    from services.detect.training.warmstart import load_onnx_weights, max_load_error
+    from irisnav.training.model import Detector, ModelSpec
+    from irisnav.training.warmstart import load_onnx_weights, max_load_error
 
     model = load_onnx_weights(Detector(ModelSpec()), SHIPPED_MODEL, 320)
     assert max_load_error(model, SHIPPED_MODEL, 320) < 1e-2  # px / score units; a wrong mapping is off by 10s
 
 
 def test_warm_start_refuses_a_model_of_another_spec() -> None:
-    from services.detect.training.model import TINY, Detector
-    from services.detect.training.warmstart import load_onnx_weights
+    from irisnav.training.model import TINY, Detector
+    from irisnav.training.warmstart import load_onnx_weights
 
     with pytest.raises(ValueError, match="convolution"):
         load_onnx_weights(Detector(TINY), SHIPPED_MODEL, 320)

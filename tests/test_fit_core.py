@@ -1,7 +1,7 @@
 """services.fit.core against the synthetic renderer's exact limbus truth (pye3d style: metric
 errors against ground truth, explicit tolerances).
 
-Frames come from ``irisnav.synth`` (its named scenes, or one of them with the appearance changed).
+Frames come from ``services.sim`` (its named scenes, or one of them with the appearance changed).
 The iris box handed to the fit is the truth's visible-iris box moved and resized by up to 10 %,
 and the crop follows detect's rule (iris box grown by 35 %, cut to the sclera box), so the fit
 sees what it will see behind the detector.
@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from irisnav.synth.appearance import IRIS_COLORS, Light, Look, ShadowBand
-from irisnav.synth.scenes import Scene, get_scene
-from irisnav.synth.truth import Truth
 from services.common.geometry import Ellipse
 from services.fit.config import FitConfig
 from services.fit.core import BoxPx, FitInputError, FitResult, fit_iris, plain_fit
+from services.sim.appearance import IRIS_COLORS, Light, Look, ShadowBand
+from services.sim.scenes import Scene, get_scene
+from services.sim.truth import Truth
 
 cv2.setNumThreads(1)
 

@@ -11,11 +11,11 @@ import msgspec
 import numpy as np
 import pytest
 
-from irisnav.synth.scenes import get_scene
 from schemas import Box, Crop, Header, IrisFit, Regions, decode, encode
 from schemas.image import RawImage
 from services.fit.config import FitConfig
 from services.fit.node import FitNode
+from services.sim.scenes import get_scene
 from tests.test_fit_core import Shot, shots
 
 HEADER = Header(seq=42, stamp_ns=1_700_000_000_000, frame_id="cam0")

@@ -9,14 +9,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from irisnav.synth.appearance import Appearance, Look
-from irisnav.synth.domains import DILATED_PUPIL, microscope_look, nir_appearance, nir_look, surgical_props
-from irisnav.synth.model import EyeState
-from irisnav.synth.render import render
-from irisnav.synth.scenes import SCENES, camera_for, get_scene, paper_lighting
-from irisnav.synth.textures import make_textures
-from irisnav.synth.truth import Truth
-from services.detect.training import randomize
+from irisnav.training import randomize
+from services.sim.appearance import Appearance, Look
+from services.sim.domains import DILATED_PUPIL, microscope_look, nir_appearance, nir_look, surgical_props
+from services.sim.model import EyeState
+from services.sim.render import render
+from services.sim.scenes import SCENES, camera_for, get_scene, paper_lighting
+from services.sim.textures import make_textures
+from services.sim.truth import Truth
 
 NDArrayU8 = np.ndarray
 

@@ -9,12 +9,12 @@ import cv2
 import numpy as np
 import pytest
 
-from irisnav.synth.appearance import Bar, Disc, Lids, ideal_appearance
-from irisnav.synth.errors import SynthError
-from irisnav.synth.model import EyeState, look_at, make_pose, rot_x, rot_y, rot_z
-from irisnav.synth.render import render
-from irisnav.synth.scenes import get_scene
 from services.common.geometry import Intrinsics
+from services.sim.appearance import Bar, Disc, Lids, ideal_appearance
+from services.sim.errors import SynthError
+from services.sim.model import EyeState, look_at, make_pose, rot_x, rot_y, rot_z
+from services.sim.render import render
+from services.sim.scenes import get_scene
 
 FACING = np.array([0.0, 0.0, -1.0])
 # the paper's 1080p focal length on a smaller image: same pixels per mm at the eye, faster to render

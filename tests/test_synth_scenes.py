@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from irisnav.synth.errors import SynthError
-from irisnav.synth.model import look_at
-from irisnav.synth.scenes import SCENES, get_scene
+from services.sim.errors import SynthError
+from services.sim.model import look_at
+from services.sim.scenes import SCENES, get_scene
 
 
 def yaw_deg(normal: tuple[float, float, float]) -> float:
@@ -100,7 +100,7 @@ def test_closed_loop_camera_pose_override() -> None:
     iris_world = spec.eye.eyeball_center_mm + spec.eye.limbus_depth_mm * spec.eye.gaze
     cam_pos = iris_world + 209.0 * spec.eye.gaze  # on the gaze axis, 209 mm out
     T = look_at(cam_pos, iris_world)
-    from irisnav.synth.render import render
+    from services.sim.render import render
 
     img, t = render(spec.camera, T, spec.eye, spec.appearance, scene.frame_rng(0))
     assert np.allclose(t.center_mm, [0.0, 0.0, 209.0], atol=1e-9)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from irisnav.synth.errors import SynthError
-from irisnav.synth.training import IRIS_CLASS, SCLERA_CLASS, box_to_yolo, random_training_sample
+from services.sim.errors import SynthError
+from services.sim.training import IRIS_CLASS, SCLERA_CLASS, box_to_yolo, random_training_sample
 
 
 def test_samples_are_varied_images_with_boxes_inside_them() -> None:

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from irisnav.synth.appearance import ideal_appearance
-from irisnav.synth.model import EyeState, rot_x, rot_y
-from irisnav.synth.render import render
 from services.common.geometry import Intrinsics
+from services.sim.appearance import ideal_appearance
+from services.sim.model import EyeState, rot_x, rot_y
+from services.sim.render import render
 
 FACING = np.array([0.0, 0.0, -1.0])
 CAM = Intrinsics(width=640, height=480, fx=1400.0, fy=1400.0, cx=319.5, cy=239.5)

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import yaml
 
-from irisnav.synth.cli import main
-from irisnav.synth.errors import SynthError
-from irisnav.synth.scenes import get_scene
-from irisnav.synth.video import write_scene
+from irisnav.render import main
+from services.sim.errors import SynthError
+from services.sim.scenes import get_scene
+from services.sim.video import write_scene
 
 KEYS = ["frame", "iris", "iris_center_px", "center_mm", "normal", "eyeball_center_mm", "iris_radius_mm"]
 

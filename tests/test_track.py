@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from irisnav.synth import write_scene
+from services.sim import write_scene
 
 PY = sys.executable
 FRAMES = 24

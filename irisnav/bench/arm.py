@@ -32,12 +32,12 @@ import zenoh
 
 from irisnav.bench.stats import pct, table, write_json
 from irisnav.launcher import Graph, ProcessSpec, Supervisor
-from irisnav.synth.scenes import EyeSteps, Step, get_arm_scenario
 from irisnav.tools.procs import endpoint, free_port
 from schemas import ArmEnable, ArmState, DecodeError, EyePose, EyeTruth, Header, Health, Message, decode_any, encode
 from services.common.bus import zenoh_config
 from services.common.run import setup_logging
 from services.common.topics import Keys
+from services.sim.scenes import EyeSteps, Step, get_arm_scenario
 
 PAPER = {"mean_distance_mm": 209.362, "mean_error_deg": 2.078}
 STAGES = ("detect", "fit", "pose", "arm")

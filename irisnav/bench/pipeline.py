@@ -20,12 +20,12 @@ import zenoh
 
 from irisnav.bench.stats import pct, table, write_json
 from irisnav.launcher import Graph, ProcessSpec, Supervisor
-from irisnav.synth import write_scene
 from irisnav.tools.procs import endpoint, free_port
 from schemas import DecodeError, EyePose, Health, decode_any
 from services.common.bus import zenoh_config
 from services.common.run import setup_logging
 from services.common.topics import Keys
+from services.sim import write_scene
 
 SCENES = {"1920x1080": "paper1080", "640x360": "paper360"}
 CLIP_FRAMES = 150

@@ -27,10 +27,10 @@ from services.common.errors import BadInput
 from services.common.images import Frame
 
 try:  # the renderer is part of the irisnav tools package
-    from irisnav.synth import SynthError, Truth, render
-    from irisnav.synth.scenes import ArmScenario, get_arm_scenario
+    from services.sim import SynthError, Truth, render
+    from services.sim.scenes import ArmScenario, get_arm_scenario
 except ImportError as exc:  # pragma: no cover - broken install
-    raise ImportError(f"closed-loop synthetic source needs irisnav.synth: {exc}") from exc
+    raise ImportError(f"closed-loop synthetic source needs services.sim: {exc}") from exc
 
 log = logging.getLogger("irisnav.capture")
 

@@ -7,9 +7,9 @@ from services.common.errors import BadInput
 from services.common.images import Frame
 
 try:  # the renderer is part of the irisnav tools package
-    from irisnav.synth import SynthError, Truth, get_scene
+    from services.sim import SynthError, Truth, get_scene
 except ImportError as exc:  # pragma: no cover - broken install
-    raise ImportError(f"synthetic source needs irisnav.synth: {exc}") from exc
+    raise ImportError(f"synthetic source needs services.sim: {exc}") from exc
 
 
 def calibration_of(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> CameraCalibration:

@@ -18,8 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from irisnav.realdata import box_of_ellipse, load_annotations, read_image, visible_iris_box
+from irisnav.training.data import GtBox, Sample
 from services.common.geometry import Ellipse
-from services.detect.training.data import GtBox, Sample
 
 Image = NDArray[np.uint8]
 

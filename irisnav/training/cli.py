@@ -28,11 +28,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from irisnav.training.data import Sample, SampleFn, sample_rng, synth_sample
+from irisnav.training.evaluate import Metrics, evaluate
+from irisnav.training.realcheck import check_real
 from services.detect.config import SHIPPED_MODEL, DetectConfig
 from services.detect.core import Detection, Detector
-from services.detect.training.data import Sample, SampleFn, sample_rng, synth_sample
-from services.detect.training.evaluate import Metrics, evaluate
-from services.detect.training.realcheck import check_real
 
 log = logging.getLogger("irisnav.detect.training")
 
@@ -149,15 +149,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def real_val(detector: Detector, files: Sequence[Path]) -> dict[str, object]:
     """AP50 / AP50-95 and the iris figures on the checked 'val' entries (never trained on), per file and all."""
-    from services.detect.training.real import load_real_eyes
+    from irisnav.realdata import visible_iris_box
+    from irisnav.training.real import load_real_eyes
 
     out: dict[str, object] = {}
     every: list[Sample] = []
     for f in files:
         frames: list[Sample] = []
         for eye in load_real_eyes([f], split="val", allow_empty=True):
-            from irisnav.realdata import visible_iris_box
-
             h, w = eye.image.shape[:2]
             boxes: list[tuple[int, float, float, float, float]] = []
             if eye.limbus is not None:
@@ -180,8 +179,8 @@ def real_val(detector: Detector, files: Sequence[Path]) -> dict[str, object]:
 
 
 def scene_check(detector: Detector, per_scene: int) -> dict[str, dict[str, float]]:
-    """The named irisnav.synth scenes (what tracking runs on), ``per_scene`` frames each, full size."""
-    from irisnav.synth.scenes import SCENES, get_scene
+    """The named services.sim scenes (what tracking runs on), ``per_scene`` frames each, full size."""
+    from services.sim.scenes import SCENES, get_scene
 
     rows: dict[str, dict[str, float]] = {}
     for name in SCENES:
@@ -204,10 +203,10 @@ def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, ob
     """Render or reuse the set, train, export; returns the training half of the report."""
     import torch
 
-    from services.detect.training.data import Augment, JoinedSets, SampleSet, batches, render_set
-    from services.detect.training.export import export_onnx, max_export_error
-    from services.detect.training.model import TINY, ModelSpec, count_parameters
-    from services.detect.training.train import TrainConfig, train
+    from irisnav.training.data import Augment, JoinedSets, SampleSet, batches, render_set
+    from irisnav.training.export import export_onnx, max_export_error
+    from irisnav.training.model import TINY, ModelSpec, count_parameters
+    from irisnav.training.train import TrainConfig, train
 
     spec = TINY if args.smoke else ModelSpec()
     cfg = TrainConfig(imgsz=args.imgsz, batch=args.batch, steps=args.steps, minutes=args.minutes, lr=args.lr,
@@ -219,7 +218,7 @@ def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, ob
     data: SampleSet = render_set(args.cache / f"train_{args.imgsz}_s{args.seed}_n{n_synth}_v2", n_synth, args.imgsz,
                                  args.seed, synth_sample, workers=args.workers)
     if args.real_annotations:
-        from services.detect.training.real import RealSampler, load_real_eyes
+        from irisnav.training.real import RealSampler, load_real_eyes
 
         eyes = load_real_eyes(list(args.real_annotations), split="train")
         real_fn = RealSampler(eyes)
@@ -230,8 +229,8 @@ def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, ob
     render_s = time.monotonic() - t0
     model = None
     if args.init_from is not None:
-        from services.detect.training.model import Detector as TorchDetector
-        from services.detect.training.warmstart import load_onnx_weights, max_load_error
+        from irisnav.training.model import Detector as TorchDetector
+        from irisnav.training.warmstart import load_onnx_weights, max_load_error
 
         model = load_onnx_weights(TorchDetector(spec), args.init_from, args.imgsz)
         log.info("started from %s (max difference to its ONNX %.1e)", args.init_from,

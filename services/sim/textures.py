@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from irisnav.synth.appearance import IRIS_EXTENT, SCLERA_EXTENT, Look, Textures
+from services.sim.appearance import IRIS_EXTENT, SCLERA_EXTENT, Look, Textures
 
 F32 = NDArray[np.float32]
 

@@ -5,7 +5,7 @@ and then partly outside), gaze up to 50 degrees off the camera, eyelids or a spe
 drapes, plain or cluttered backdrops, 0-3 lights with corneal highlights, exposure, shadow bands, vignetting,
 white balance, look-alike dark discs and instrument bars (never over the iris), blur, noise, JPEG, grayscale,
 and some frames with no eye at all. Labels are ``(cls, x0, y0, x1, y1)`` with ``cls`` 0 = iris, 1 = sclera (the
-visible eye region), boxes in the pixel-centre frame of :class:`irisnav.synth.truth.Box`; use
+visible eye region), boxes in the pixel-centre frame of :class:`services.sim.truth.Box`; use
 :func:`box_to_yolo` for the normalized ``cx, cy, w, h`` of YOLO label files.
 """
 
@@ -16,7 +16,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from irisnav.synth.appearance import (
+from services.common.geometry import Intrinsics, conic_to_ellipse, project_circle_conic
+from services.sim.appearance import (
     BACKDROP_COLORS,
     IRIS_COLORS,
     Appearance,
@@ -28,12 +29,11 @@ from irisnav.synth.appearance import (
     Look,
     ShadowBand,
 )
-from irisnav.synth.errors import SynthError
-from irisnav.synth.model import EyeState, rot_z, rotation_between
-from irisnav.synth.render import render
-from irisnav.synth.textures import make_textures
-from irisnav.synth.truth import Box, Truth
-from services.common.geometry import Intrinsics, conic_to_ellipse, project_circle_conic
+from services.sim.errors import SynthError
+from services.sim.model import EyeState, rot_z, rotation_between
+from services.sim.render import render
+from services.sim.textures import make_textures
+from services.sim.truth import Box, Truth
 
 F64 = NDArray[np.float64]
 Label = tuple[int, float, float, float, float]

@@ -21,7 +21,7 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
-from services.detect.training.model import Detector
+from irisnav.training.model import Detector
 
 
 def _convs(model: nn.Module) -> list[tuple[nn.Conv2d, nn.BatchNorm2d | None]]:
@@ -67,7 +67,7 @@ def _conv_weights(path: Path) -> list[tuple[np.ndarray, np.ndarray | None]]:
 
 def _node_order(model: Detector, imgsz: int) -> list[int]:
     """For each Conv node of the exported graph (in order), the index of its torch convolution."""
-    from services.detect.training.export import Exported
+    from irisnav.training.export import Exported
 
     probe = Detector(model.spec).eval()
     convs = _convs(probe)
@@ -121,7 +121,7 @@ def max_load_error(model: Detector, path: Path, imgsz: int) -> float:
     """Largest absolute difference between ``model`` and the ONNX ``path`` on a random input."""
     import onnxruntime as ort
 
-    from services.detect.training.export import Exported
+    from irisnav.training.export import Exported
 
     x = np.random.default_rng(0).random((1, 3, imgsz, imgsz), dtype=np.float32)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])

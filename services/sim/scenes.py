@@ -2,7 +2,7 @@
 
 Every scene has a static camera at the world origin (world frame = camera frame) and an eye turned by a scenario.
 For closed-loop simulation take a frame's :class:`FrameSpec` from :meth:`Scene.spec`, replace its ``T_cam_world``
-with the simulated arm's camera pose and call :func:`irisnav.synth.render.render` with it.
+with the simulated arm's camera pose and call :func:`services.sim.render.render` with it.
 
 The paper's experiments (1920x1080 at about 100 mm, 640x360 at about 50 mm, the eye model turning -30 to +30
 degrees about the camera's y axis over 300 frames at 30 Hz, and the same after a 30 degree turn about x) are
@@ -25,7 +25,8 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from irisnav.synth.appearance import (
+from services.common.geometry import Intrinsics
+from services.sim.appearance import (
     BACKDROP_COLORS,
     IRIS_COLORS,
     Appearance,
@@ -37,7 +38,7 @@ from irisnav.synth.appearance import (
     ShadowBand,
     Textures,
 )
-from irisnav.synth.domains import (
+from services.sim.domains import (
     drape_flap,
     instrument,
     microscope_appearance,
@@ -47,8 +48,8 @@ from irisnav.synth.domains import (
     speculum_wires,
     swab,
 )
-from irisnav.synth.errors import SynthError
-from irisnav.synth.model import (
+from services.sim.errors import SynthError
+from services.sim.model import (
     DEFAULT_EYEBALL_RADIUS_MM,
     DEFAULT_IRIS_RADIUS_MM,
     EyeState,
@@ -56,10 +57,9 @@ from irisnav.synth.model import (
     rot_y,
     rotation_between,
 )
-from irisnav.synth.render import render
-from irisnav.synth.textures import make_textures
-from irisnav.synth.truth import Truth
-from services.common.geometry import Intrinsics
+from services.sim.render import render
+from services.sim.textures import make_textures
+from services.sim.truth import Truth
 
 F64 = NDArray[np.float64]
 
@@ -362,7 +362,7 @@ def _lidsoff1080() -> Scene:
 
 
 # ------------------------------------------------------------------------------------------- other domains
-# The surgical microscope and mono NIR eye cameras (irisnav.synth.domains): what the detector meets on real data.
+# The surgical microscope and mono NIR eye cameras (services.sim.domains): what the detector meets on real data.
 
 SURGERY_CENTER = np.array([6.0, -4.0, 51.0 + LIMBUS_DEPTH_MM])  # iris ~324 px (30 % of 1080) across at fx 1400
 SURGERY_PUPIL_MM = 0.65 * DEFAULT_IRIS_RADIUS_MM  # dilated

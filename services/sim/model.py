@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from irisnav.synth.errors import SynthError
+from services.sim.errors import SynthError
 
 FloatArray = NDArray[np.float64]
 

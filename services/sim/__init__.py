@@ -6,18 +6,18 @@
   ``scene.render(i)`` the frame;
 - :func:`write_scene`: ``SCENE.mp4``, ``SCENE.camera.yaml``, ``SCENE.truth.jsonl`` (``irisnav render``);
 - :func:`random_training_sample`: domain-randomized detector training images with iris/sclera boxes.
-- :mod:`irisnav.synth.domains`: the surgical-microscope and mono NIR looks (scenes ``surgery1080``, ``nir384``).
+- :mod:`services.sim.domains`: the surgical-microscope and mono NIR looks (scenes ``surgery1080``, ``nir384``).
 """
 
-from irisnav.synth.appearance import Appearance, Bar, Disc, Lids, Light, Look, ShadowBand, Textures, ideal_appearance
-from irisnav.synth.errors import SynthError
-from irisnav.synth.model import EyeState, look_at, make_pose, rot_x, rot_y, rot_z
-from irisnav.synth.render import render
-from irisnav.synth.scenes import SCENES, FrameSpec, Scene, camera_for, get_scene
-from irisnav.synth.textures import make_textures
-from irisnav.synth.training import box_to_yolo, random_training_sample
-from irisnav.synth.truth import Box, Truth
-from irisnav.synth.video import ScenePaths, camera_yaml, write_scene
+from services.sim.appearance import Appearance, Bar, Disc, Lids, Light, Look, ShadowBand, Textures, ideal_appearance
+from services.sim.errors import SynthError
+from services.sim.model import EyeState, look_at, make_pose, rot_x, rot_y, rot_z
+from services.sim.render import render
+from services.sim.scenes import SCENES, FrameSpec, Scene, camera_for, get_scene
+from services.sim.textures import make_textures
+from services.sim.training import box_to_yolo, random_training_sample
+from services.sim.truth import Box, Truth
+from services.sim.video import ScenePaths, camera_yaml, write_scene
 
 __all__ = [
     "SCENES",

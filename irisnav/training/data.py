@@ -33,8 +33,8 @@ MAX_BOXES = 8
 
 
 def synth_sample(rng: np.random.Generator, size_hint: int) -> Sample:
-    """One randomized synthetic-eye training frame (irisnav.synth's renderer; imported only when used)."""
-    from services.detect.training.randomize import random_eye_frame
+    """One randomized synthetic-eye training frame (services.sim's renderer; imported only when used)."""
+    from irisnav.training.randomize import random_eye_frame
 
     img, boxes = random_eye_frame(rng, size_hint)
     # the renderer puts pixel centres at integers; boxes here have pixel i spanning [i, i+1) (as cv2.resize

@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from irisnav.synth.errors import SynthError
+from services.sim.errors import SynthError
 
 Color = tuple[float, float, float]
 

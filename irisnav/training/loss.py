@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from services.detect.training.model import Detector, anchor_points
+from irisnav.training.model import Detector, anchor_points
 
 
 def box_iou(a: Tensor, b: Tensor, ciou: bool = False, eps: float = 1e-7) -> Tensor:

@@ -12,7 +12,7 @@ import onnx
 import torch
 from torch import Tensor, nn
 
-from services.detect.training.model import STRIDES, Detector
+from irisnav.training.model import STRIDES, Detector
 
 log = logging.getLogger("irisnav.detect.training")
 

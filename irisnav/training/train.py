@@ -14,9 +14,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.detect.training.data import Batch
-from services.detect.training.loss import DetectionLoss
-from services.detect.training.model import Detector, ModelSpec
+from irisnav.training.data import Batch
+from irisnav.training.loss import DetectionLoss
+from irisnav.training.model import Detector, ModelSpec
 
 log = logging.getLogger("irisnav.detect.training")
 

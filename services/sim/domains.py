@@ -5,7 +5,7 @@
   with folds around the exposed eyeball, wire speculum arms, cotton swabs and thin metal instruments (knife,
   cannula) crossing the limbus, a coaxial ring light's ring reflection and one or two saturated spots on the
   cornea, strong circular vignetting and a warm, pinkish white balance. The pupil is dilated (set the
-  :class:`~irisnav.synth.model.EyeState`'s ``pupil_radius_mm`` to 0.5-0.8 of the iris radius, see
+  :class:`~services.sim.model.EyeState`'s ``pupil_radius_mm`` to 0.5-0.8 of the iris radius, see
   :data:`DILATED_PUPIL`);
 - the **mono NIR** view of infrared eye cameras and iris cameras (:func:`nir_look`, :func:`nir_appearance`):
   grayscale, the iris mid grey and textured (brighter than in visible light), the pupil dark, the sclera only a
@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from irisnav.synth.appearance import Appearance, Bar, Color, Lids, Light, Look, Textures
+from services.sim.appearance import Appearance, Bar, Color, Lids, Light, Look, Textures
 
 #: the pupil radius of a dilated (surgical) eye, as fractions of the iris radius
 DILATED_PUPIL = (0.5, 0.8)

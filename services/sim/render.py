@@ -30,11 +30,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from irisnav.synth.appearance import IRIS_EXTENT, SCLERA_EXTENT, Appearance, Bar, Disc, Lids
-from irisnav.synth.errors import SynthError
-from irisnav.synth.model import EyeInCamera, EyeState, eye_in_camera
-from irisnav.synth.truth import Box, Truth
 from services.common.geometry import Ellipse, Intrinsics, conic_to_ellipse, project_circle_conic
+from services.sim.appearance import IRIS_EXTENT, SCLERA_EXTENT, Appearance, Bar, Disc, Lids
+from services.sim.errors import SynthError
+from services.sim.model import EyeInCamera, EyeState, eye_in_camera
+from services.sim.truth import Box, Truth
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]

@@ -1,4 +1,4 @@
-"""Heavily randomized synthetic eye frames for detector training, drawn with irisnav.synth's renderer.
+"""Heavily randomized synthetic eye frames for detector training, drawn with services.sim's renderer.
 
 Per frame: the frame's size and aspect, the iris' size (from a few pixels, as a 40 px iris in a 1080p frame is
 after the letterbox, to close-ups filling a third of the frame), where the eye is (off-centre, partly out of
@@ -16,10 +16,12 @@ ring and spot reflections, vignetting, warm tint) and mono NIR eye and iris came
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
-from irisnav.synth.appearance import (
+from services.common.geometry import Intrinsics
+from services.sim.appearance import (
     BACKDROP_COLORS,
     BACKDROP_KINDS,
     IRIS_COLORS,
@@ -31,7 +33,7 @@ from irisnav.synth.appearance import (
     Look,
     ShadowBand,
 )
-from irisnav.synth.domains import (
+from services.sim.domains import (
     DILATED_PUPIL,
     microscope_appearance,
     microscope_look,
@@ -39,12 +41,11 @@ from irisnav.synth.domains import (
     nir_look,
     surgical_props,
 )
-from irisnav.synth.errors import SynthError
-from irisnav.synth.model import EyeState, rot_x, rot_y, rot_z
-from irisnav.synth.render import render
-from irisnav.synth.textures import make_textures
-from irisnav.synth.truth import Truth
-from services.common.geometry import Intrinsics
+from services.sim.errors import SynthError
+from services.sim.model import EyeState, rot_x, rot_y, rot_z
+from services.sim.render import render
+from services.sim.textures import make_textures
+from services.sim.truth import Truth
 
 Box5 = tuple[int, float, float, float, float]
 ASPECTS = (16 / 9, 4 / 3, 1.0, 3 / 2, 3 / 4)
@@ -217,20 +218,30 @@ def random_domain_frame(rng: np.random.Generator, size_hint: int, domain: str) -
     raise SynthError(f"unknown domain {domain!r}; known: {', '.join(DOMAIN_WEIGHTS)}")
 
 
-def random_visible_frame(rng: np.random.Generator, size_hint: int) -> Frame:
-    """The classic randomization (see the module's docstring). About 7 % have no eye."""
-    for _ in range(20):  # a random pose can put the eyeball behind or across the camera plane: draw again
-        cam = random_camera(rng, size_hint)
-        eye = random_eye(rng, cam, absent=rng.random() < 0.07)
-        z = float(eye.eyeball_center_mm[2]) - 10.4
-        iris_px = cam.fx * 2 * eye.iris_radius_mm / z
-        app = random_appearance(rng, cam, iris_px)
+def _rendered(rng: np.random.Generator, what: str,
+              draw: Callable[[], tuple[Intrinsics, EyeState, Appearance]]) -> Frame:
+    """Render ``draw()``'s camera, eye and appearance with their boxes; a random pose can put the eyeball behind or
+    across the camera plane: then draw again (at most 20 times)."""
+    for _ in range(20):
+        cam, eye, app = draw()
         try:
             img, truth = render(cam, np.eye(4), eye, app, rng)
         except SynthError:
             continue
         return img, _boxes(truth)
-    raise SynthError("no renderable random eye in 20 draws")
+    raise SynthError(f"no renderable {what} eye in 20 draws")
+
+
+def random_visible_frame(rng: np.random.Generator, size_hint: int) -> Frame:
+    """The classic randomization (see the module's docstring). About 7 % have no eye."""
+    def draw() -> tuple[Intrinsics, EyeState, Appearance]:
+        cam = random_camera(rng, size_hint)
+        eye = random_eye(rng, cam, absent=rng.random() < 0.07)
+        z = float(eye.eyeball_center_mm[2]) - 10.4
+        iris_px = cam.fx * 2 * eye.iris_radius_mm / z
+        return cam, eye, random_appearance(rng, cam, iris_px)
+
+    return _rendered(rng, "random", draw)
 
 
 def _camera(w: int, h: int, f: float) -> Intrinsics:
@@ -256,7 +267,7 @@ def random_surgical_frame(rng: np.random.Generator, size_hint: int) -> Frame:
     """A surgical-microscope frame: the iris 20 % to 90 % of the frame height across (log-uniform), the eye
     inside a speculum amid drape sheets, swabs and instruments over the limbus; the sclera box is the exposed
     eyeball."""
-    for _ in range(20):
+    def draw() -> tuple[Intrinsics, EyeState, Appearance]:
         aspect = 16 / 9 if rng.random() < 0.7 else 4 / 3
         w = round(size_hint * _u(rng, 1.0, 1.4))
         h = round(w / aspect)
@@ -271,19 +282,15 @@ def random_surgical_frame(rng: np.random.Generator, size_hint: int) -> Frame:
         look = microscope_look(rng)
         textures = make_textures(look, rng, float(np.clip(iris_px / 170.0 * 1.3, 0.25, 1.0)))
         props = surgical_props(rng, w, h, uv, iris_px / 2.0, roll, look)
-        app = microscope_appearance(textures, rng, props)
-        try:
-            img, truth = render(cam, np.eye(4), eye, app, rng)
-        except SynthError:
-            continue
-        return img, _boxes(truth)
-    raise SynthError("no renderable surgical eye in 20 draws")
+        return cam, eye, microscope_appearance(textures, rng, props)
+
+    return _rendered(rng, "surgical", draw)
 
 
 def random_nir_frame(rng: np.random.Generator, size_hint: int) -> Frame:
     """A mono NIR frame (BGR with equal channels) of a head-mounted eye camera or an iris camera: the iris 15 %
     to 60 % of the frame height across, often seen off-axis, eyelids over part of the limbus, LED glints."""
-    for _ in range(20):
+    def draw() -> tuple[Intrinsics, EyeState, Appearance]:
         aspect = 4 / 3 if rng.random() < 0.7 else (1.0 if rng.random() < 0.5 else 16 / 9)
         w = round(size_hint * _u(rng, 1.0, 1.4))
         h = round(w / aspect)
@@ -294,11 +301,7 @@ def random_nir_frame(rng: np.random.Generator, size_hint: int) -> Frame:
         eye = _eye_facing(rng, cam, uv, iris_px, r_mm, (40.0, 35.0) if rng.random() < 0.5 else (20.0, 15.0),
                           _u(rng, -30.0, 30.0), _u(rng, 1.2, 3.6))
         textures = make_textures(nir_look(rng), rng, float(np.clip(iris_px / 170.0 * 1.3, 0.25, 1.0)))
-        app = nir_appearance(textures, rng)
-        try:
-            img, truth = render(cam, np.eye(4), eye, app, rng)
-        except SynthError:
-            continue
-        return img, _boxes(truth)
-    raise SynthError("no renderable NIR eye in 20 draws")
+        return cam, eye, nir_appearance(textures, rng)
+
+    return _rendered(rng, "NIR", draw)
 

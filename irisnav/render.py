@@ -8,9 +8,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from irisnav.synth.errors import SynthError
-from irisnav.synth.scenes import SCENES
-from irisnav.synth.video import CODECS, DEFAULT_CODEC, write_scene
+from services.sim.errors import SynthError
+from services.sim.scenes import SCENES
+from services.sim.video import CODECS, DEFAULT_CODEC, write_scene
 
 PROGRESS_EVERY = 30
 

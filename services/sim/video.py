@@ -9,11 +9,11 @@ from typing import NamedTuple
 
 import cv2
 
-from irisnav.synth.errors import SynthError
-from irisnav.synth.scenes import get_scene
 from services.common.geometry import Intrinsics
+from services.sim.errors import SynthError
+from services.sim.scenes import get_scene
 
-log = logging.getLogger("irisnav.synth")
+log = logging.getLogger("services.sim")
 
 #: codec name -> FFmpeg fourcc. ``ffv1`` is lossless (decoded frames equal the rendered ones bit for bit) and is
 #: the default: the tracker's sub-pixel accuracy is measured on these videos. ``mp4v`` (MPEG-4 part 2, the only
