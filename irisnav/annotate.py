@@ -31,6 +31,7 @@ import argparse
 import functools
 import logging
 import math
+import os
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -346,8 +347,6 @@ def apply(args: argparse.Namespace, ann: AnnotationSet) -> tuple[list[Entry], di
     """Add new images, apply corrections; returns the entries touched (to draw) and their images."""
     if args.sequence:
         if args.frames:
-            import os
-
             ann.sequences[args.sequence] = SequenceSpec(
                 frames=os.path.relpath(Path(args.frames).absolute(), ann.path.parent.absolute()), fps=args.fps,
                 focal_scale=args.focal_scale)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import glob
 import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,8 +92,6 @@ class AnnotationSet:
 
     def relative(self, image: Path) -> str:
         """``image`` relative to the annotation file's folder (as stored)."""
-        import os
-
         return os.path.relpath(image.resolve(), self.path.parent.resolve())
 
     def by_name(self) -> dict[str, Entry]:

@@ -10,21 +10,31 @@ import numpy as np
 import pytest
 
 from irisnav.inproc import InprocGraph, Stage
-from irisnav.synth import get_scene
 from schemas import CompressedImage, IrisFit, RawImage, Regions
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode, is_gray
 from services.capture.synthetic import calibration_of
+from services.common.images import compressed_is_mono, compressed_size
 from services.detect.config import DetectConfig
-from services.detect.node import DetectNode, is_mono, jpeg_components, open_detector
+from services.detect.node import DetectNode, is_mono, open_detector
 from services.fit.config import FitConfig
 from services.fit.node import FitNode
+from services.sim import get_scene
 
 
 def _gray_frame(i: int = 0) -> tuple[np.ndarray, object]:
     scene = get_scene("paper360")
     img, truth = scene.render(i, 300)
     return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), truth
+
+
+def test_compressed_headers_tell_mono_from_colour() -> None:
+    g, _ = _gray_frame()
+    for ext, fmt in ((".jpg", "jpeg"), (".png", "png")):
+        mono = cv2.imencode(ext, g)[1].tobytes()
+        colour = cv2.imencode(ext, cv2.cvtColor(g, cv2.COLOR_GRAY2BGR))[1].tobytes()
+        assert compressed_is_mono(mono, fmt) and not compressed_is_mono(colour, fmt)
+        assert compressed_size(mono, fmt) == (g.shape[1], g.shape[0])
 
 
 def test_is_gray_tells_equal_channels_from_colour() -> None:
@@ -61,7 +71,8 @@ def test_mono_frames_go_through_detect_and_fit_as_mono(transport: str) -> None:
         image = next(m for t, m in out if t == "image")
         assert isinstance(image, RawImage | CompressedImage) and is_mono(image)
         if isinstance(image, CompressedImage):
-            assert jpeg_components(image.data) == 1
+            assert compressed_is_mono(image.data, "jpeg")
+            assert compressed_size(image.data, "jpeg") == (cam.width, cam.height)
         regions = next(m for t, m in out if t == "regions")
         assert isinstance(regions, Regions) and regions.crop is not None and regions.crop.encoding == "mono8"
         fit = next(m for t, m in out if t == "iris")

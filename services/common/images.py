@@ -47,14 +47,9 @@ def image_to_array(msg: RawImage | CompressedImage) -> Frame:
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
-def compressed_size(data: bytes, fmt: str) -> tuple[int, int] | None:
-    """(width, height) a JPEG or PNG says it has, read from its header without decoding it; None if the header
-    cannot be read. Lets a decoder refuse a frame before it allocates what the header claims."""
-    if fmt == "png":
-        if len(data) >= 24 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
-            return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-        return None
-    if fmt != "jpeg" or data[:2] != b"\xff\xd8":
+def _jpeg_frame_header(data: bytes) -> tuple[int, int, int] | None:
+    """(width, height, colour components) of a JPEG's frame header, walking its markers; None if unreadable."""
+    if data[:2] != b"\xff\xd8":
         return None
     i, n = 2, len(data)
     while i + 4 <= n:
@@ -71,10 +66,30 @@ def compressed_size(data: bytes, fmt: str) -> tuple[int, int] | None:
         if length < 2:
             return None
         if marker in _JPEG_SOF:
-            if i + 9 > n:
+            if i + 10 > n:
                 return None
-            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+            return (int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big"),
+                    int(data[i + 9]))
         if marker == 0xDA:  # start of scan before any frame header
             return None
         i += 2 + length
     return None
+
+
+def compressed_size(data: bytes, fmt: str) -> tuple[int, int] | None:
+    """(width, height) a JPEG or PNG says it has, read from its header without decoding it; None if the header
+    cannot be read. Lets a decoder refuse a frame before it allocates what the header claims."""
+    if fmt == "png":
+        if len(data) >= 24 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+            return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        return None
+    header = _jpeg_frame_header(data) if fmt == "jpeg" else None
+    return None if header is None else header[:2]
+
+
+def compressed_is_mono(data: bytes, fmt: str) -> bool:
+    """A one-component (grayscale) JPEG or a grayscale PNG, read from its header."""
+    if fmt == "png":
+        return len(data) >= 26 and data[12:16] == b"IHDR" and data[25] in (0, 4)
+    header = _jpeg_frame_header(data) if fmt == "jpeg" else None
+    return header is not None and header[2] == 1

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from schemas import Box, CameraCalibration, CompressedImage, Crop, Message, RawImage, Regions
-from services.common.images import compressed_size
+from services.common.images import compressed_is_mono, compressed_size
 from services.detect.config import DetectConfig
 from services.detect.core import Detection, Detector, choose_eye, eye_region_crop, shifted, zoom_window
 
@@ -82,23 +82,10 @@ def compressed_to_bgr(msg: CompressedImage, expected: tuple[int, int] | None = N
 
 
 def is_mono(msg: RawImage | CompressedImage) -> bool:
-    """A mono8 raw frame, or a grayscale (single-component) JPEG."""
+    """A mono8 raw frame, or a grayscale compressed one (read from its header)."""
     if isinstance(msg, RawImage):
         return msg.encoding == "mono8"
-    return msg.format == "jpeg" and jpeg_components(msg.data) == 1
-
-
-def jpeg_components(data: bytes) -> int | None:
-    """Number of colour components in a baseline/progressive JPEG's frame header (None if not found)."""
-    i = 2
-    n = len(data)
-    while i + 9 < n and data[i] == 0xFF:
-        marker = data[i + 1]
-        length = (data[i + 2] << 8) | data[i + 3]
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            return int(data[i + 9])
-        i += 2 + length
-    return None
+    return compressed_is_mono(msg.data, msg.format)
 
 
 def to_box(d: Detection, names: dict[int, str]) -> Box:
