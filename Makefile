@@ -37,9 +37,11 @@ test-fast: venv
 demo: venv
 	$(PY) -m irisnav demo deploy/local.toml --duration 20 --rrd demo.rrd --mcap demo.mcap
 
+# ruff, mypy, and the import contracts of pyproject.toml (the layers of docs/ARCHITECTURE.md §4)
 lint: venv
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy schemas services irisnav
+	$(VENV)/bin/lint-imports --no-cache
 
 clean:
 	rm -rf .cache demo.rrd demo.mcap .pytest_cache .mypy_cache .ruff_cache

@@ -16,7 +16,8 @@ import zenoh
 
 from irisnav.bench.arm import LoopRecording, enable_arm
 from irisnav.bench.stats import pct
-from irisnav.launcher import Supervisor, load_graph
+from irisnav.graph import load_graph
+from irisnav.launcher import Supervisor
 from services.common.bus import zenoh_config
 from services.common.errors import BadInput
 from services.common.geometry import angle_between_deg
@@ -89,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging("demo", args.verbose)
     try:
-        graph = load_graph(args.graph)
+        graph = load_graph(args.graph, "one machine")
     except BadInput as exc:
         log.error("%s", exc)
         return 2

@@ -35,7 +35,7 @@ from irisnav.tools.progress import Progress
 from schemas import EyePose
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
-from services.capture.synthetic import calibration_of
+from services.common.calibration import calibration_of
 from services.common.geometry import Ellipse
 from services.detect.config import DetectConfig
 from services.detect.core import Detector

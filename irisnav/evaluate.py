@@ -30,7 +30,7 @@ from irisnav.tools.progress import Progress
 from schemas import EyePose, IrisFit
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
-from services.capture.synthetic import calibration_of
+from services.common.calibration import calibration_of
 from services.common.geometry import angle_between_deg
 from services.common.run import setup_logging
 from services.detect.config import DetectConfig

@@ -1,16 +1,7 @@
 """``irisnav up GRAPH``: start the processes a graph file lists, wait for their liveliness,
 restart a crashed one with back-off, and stop them all on Ctrl-C / SIGTERM (or after --duration).
 
-A graph (``deploy/local.toml``)::
-
-    cell = "or1"
-    camera = "cam0"
-    router = "tcp/127.0.0.1:7447"      # the launcher runs `irisnav router` here; everyone connects to it
-
-    [[process]]
-    name = "capture"                    # liveliness: irisnav/<cell>/alive/<name>
-    args = ["-m", "services.capture", "--source", "synthetic:paper1080", "--rate", "30"]
-    restart = "on-failure"              # or "never"
+The graph's layout (one machine): :mod:`irisnav.graph`; ``deploy/local.toml`` is one.
 """
 
 from __future__ import annotations
@@ -20,18 +11,15 @@ import logging
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
-import msgspec
 import zenoh
 
+from irisnav.graph import Graph, ServiceSpec, load_graph
 from services.common.bus import zenoh_config
 from services.common.errors import BadInput
 from services.common.run import setup_logging
@@ -40,48 +28,13 @@ from services.common.topics import Keys
 log = logging.getLogger("irisnav.up")
 
 
-class ProcessSpec(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    name: str
-    args: list[str]
-    restart: Literal["on-failure", "never"] = "on-failure"
-    #: does it declare a liveliness token (services do; plain tools may not)
-    alive: bool = True
-    #: environment variables to add
-    env: dict[str, str] = msgspec.field(default_factory=dict)
-
-
-class Graph(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    cell: str = "or1"
-    camera: str = "cam0"
-    router: str = "tcp/127.0.0.1:7447"
-    lease_ms: int = 0
-    startup_timeout_s: float = 30.0
-    process: list[ProcessSpec] = msgspec.field(default_factory=list)
-
-
-def load_graph(path: str | Path, overrides: dict[str, str] | None = None) -> Graph:
-    p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise BadInput(f"graph file {p} does not exist") from None
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise BadInput(f"graph file {p} cannot be read: {exc}") from None
-    raw.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    try:
-        graph = msgspec.convert(raw, Graph)
-        Keys(graph.cell, graph.camera)
-    except (msgspec.ValidationError, ValueError) as exc:
-        raise BadInput(f"graph file {p}: {exc}") from None
-    names = [s.name for s in graph.process]
-    if len(set(names)) != len(names):
-        raise BadInput(f"graph file {p}: process names must be unique, got {names}")
-    return graph
+#: irisnav.bench's name for a graph's service
+ProcessSpec = ServiceSpec
 
 
 @dataclass
 class Child:
-    spec: ProcessSpec
+    spec: ServiceSpec
     argv: list[str]
     proc: subprocess.Popen[bytes] | None = None
     started: float = 0.0
@@ -93,14 +46,6 @@ class Child:
     exit_codes: list[int] = field(default_factory=list)
 
 
-def bus_args(graph: Graph, name: str) -> list[str]:
-    args = ["--mode", "peer", "--connect", graph.router, "--listen", "tcp/127.0.0.1:0",
-            "--cell", graph.cell, "--camera", graph.camera, "--name", name]
-    if graph.lease_ms:
-        args += ["--lease-ms", str(graph.lease_ms)]
-    return args
-
-
 class Supervisor:
     def __init__(self, graph: Graph, log_dir: Path | None = None) -> None:
         self.graph = graph
@@ -110,12 +55,8 @@ class Supervisor:
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
         self.children: list[Child] = []
-        py = sys.executable
-        router = ProcessSpec(name="router", args=["-m", "irisnav", "router", "--listen", graph.router,
-                                                  "--cell", graph.cell, "--name", "router"])
-        self.children.append(Child(router, [py, *router.args]))
-        for spec in graph.process:
-            self.children.append(Child(spec, [py, *spec.args, *bus_args(graph, spec.name)]))
+        for spec in graph.specs():  # the router first
+            self.children.append(Child(spec, graph.argv(spec.name)))
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -248,7 +189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging("up", args.verbose)
     try:
-        graph = load_graph(args.graph, {"router": args.router})
+        graph = load_graph(args.graph, "one machine", router=args.router)
     except BadInput as exc:
         log.error("%s", exc)
         return 2

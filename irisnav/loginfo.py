@@ -23,7 +23,7 @@ from services.common.errors import BadInput
 from services.common.run import service_main
 from services.recorder.config import check_writable
 from services.recorder.mcaplog import LogFileError, LogInfo, log_info, repair_mcap
-from services.recorder.rerun_tool import repair_rrd, rerun_home
+from services.recorder.rerun_tool import repair_rrd
 
 RRD_MAGIC = b"RRF2"
 
@@ -83,7 +83,7 @@ def repair_cmd(args: argparse.Namespace) -> int:
     if dst.resolve() == src.resolve():
         raise BadInput(f"the output {dst} is the input; choose another -o")
     if head.startswith(RRD_MAGIC):
-        repair_rrd(src, dst, rerun_home())
+        repair_rrd(src, dst)
         print(f"repaired {src} -> {dst}")
     else:
         print(f"repaired {src}: {repair_mcap(src, dst)} messages -> {dst}")

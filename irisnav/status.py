@@ -24,7 +24,6 @@ import argparse
 import json
 import threading
 import time
-import tomllib
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -35,6 +34,7 @@ import msgspec
 import zenoh
 
 from irisnav.bench.stats import table
+from irisnav.graph import load_graph
 from schemas import ArmEnable, ArmState, DecodeError, EyePose, Header, Health, decode_any
 from services.common.bus import add_bus_args, config_from_args
 from services.common.errors import BadInput
@@ -200,21 +200,10 @@ def own_cert_warnings(args: argparse.Namespace) -> list[str]:
 
 
 def expected_services(args: argparse.Namespace) -> list[str]:
+    """``--expect`` names, then those of ``--graph`` (either layout; on one machine, the launcher's router too)."""
     names = list(args.expect)
     if args.graph:
-        p = Path(args.graph)
-        try:
-            raw = tomllib.loads(p.read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise BadInput(f"graph file {p} cannot be read: {exc}") from None
-        if "machine" in raw:  # a multi-machine graph (deploy/or.toml)
-            from irisnav.deploy import load_deployment
-
-            names += load_deployment(p).services()
-        else:  # a one-machine launcher graph (deploy/local.toml): its router too
-            from irisnav.launcher import load_graph
-
-            names += ["router", *(s.name for s in load_graph(p).process if s.alive)]
+        names += load_graph(args.graph).expected()
     return list(dict.fromkeys(names))
 
 

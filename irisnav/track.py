@@ -1,6 +1,6 @@
 """``irisnav track VIDEO --camera CAMERA.yaml --iris-radius-mm R --out OUT.jsonl``
 
-One JSON line per input frame, in order, none skipped (design.md §4):
+One JSON line per input frame, in order, none skipped (docs/ARCHITECTURE.md §9):
 ``{"frame", "tracked", "iris": {"cx","cy","a","b","angle_deg"}|null, "sclera_center", "center_mm",
 "normal", "confidence", "latency_ms"}``. ``--mode inproc`` runs the stages' code in this process;
 ``--mode pipeline`` starts the real processes (router, detect, fit, pose, and capture as the fake
@@ -23,8 +23,9 @@ import cv2
 import msgspec
 import zenoh
 
+from irisnav.graph import Graph, ServiceSpec
 from irisnav.inproc import InprocGraph, Stage
-from irisnav.launcher import Graph, ProcessSpec, Supervisor
+from irisnav.launcher import Supervisor
 from irisnav.tools.procs import endpoint, free_port
 from irisnav.tools.progress import Progress
 from schemas import EyePose, Message, decode_any
@@ -32,6 +33,7 @@ from services.capture.__main__ import load_calibration
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
 from services.capture.sources import open_source
+from services.common.anatomy import IRIS_RADIUS_MM
 from services.common.bus import zenoh_config
 from services.common.errors import BadInput
 from services.common.run import setup_logging
@@ -114,15 +116,15 @@ def track_pipeline(video: Path, camera: Path, iris_radius_mm: float | None, conf
     common = ["--config", config] if config else []
     pose_args = ["--iris-radius-mm", str(iris_radius_mm)] if iris_radius_mm else []
     procs = [
-        ProcessSpec(name="detect", args=["-m", "services.detect", *common, *(["--model", model] if model else [])]),
-        ProcessSpec(name="fit", args=["-m", "services.fit", *common]),
-        ProcessSpec(name="pose", args=["-m", "services.pose", *common, *pose_args]),
+        ServiceSpec(name="detect", args=["-m", "services.detect", *common, *(["--model", model] if model else [])]),
+        ServiceSpec(name="fit", args=["-m", "services.fit", *common]),
+        ServiceSpec(name="pose", args=["-m", "services.pose", *common, *pose_args]),
     ]
     if record:
-        procs.append(ProcessSpec(name="recorder", args=["-m", "services.recorder", "--rrd", f"{record}.rrd",
+        procs.append(ServiceSpec(name="recorder", args=["-m", "services.recorder", "--rrd", f"{record}.rrd",
                                                         "--mcap", f"{record}.mcap"]))
     waits = [a for p in procs for a in ("--wait-alive", p.name)]
-    procs.append(ProcessSpec(name="capture", restart="never", args=[
+    procs.append(ServiceSpec(name="capture", restart="never", args=[
         "-m", "services.capture", "--source", f"video:{video}", "--calibration", str(camera), "--rate", "0",
         "--ack", "eye", "--ack-timeout", "30", "--stamp", "media", *waits]))
     graph = Graph(cell=keys.cell, camera=keys.camera, router=endpoint(free_port()), process=procs)
@@ -163,7 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("video", type=Path)
     p.add_argument("--camera", required=True, type=Path, help="calibration: ROS camera_info or OpenCV YAML/JSON")
-    p.add_argument("--iris-radius-mm", type=float, default=None, help="iris (limbus) radius (default 5.9)")
+    p.add_argument("--iris-radius-mm", type=float, default=None,
+                   help=f"iris (limbus) radius (default {IRIS_RADIUS_MM:g})")
     p.add_argument("--out", required=True, type=Path, help="JSON lines output")
     p.add_argument("--mode", choices=["inproc", "pipeline"], default="inproc")
     p.add_argument("--record", default=None, metavar="PREFIX", help="pipeline mode: also write PREFIX.rrd/.mcap")

@@ -34,8 +34,13 @@ class EyePose(Message, frozen=True, kw_only=True):
     method: Literal["exact", "paper"] = "exact"
     ambiguity: Literal["sclera", "continuity", "none"] = "none"
     skipped: int = 0
+    #: the normal's expected error (deg, one sigma): large head-on from the ellipse alone, small once the tracked
+    #: eyeball centre takes part (``confidence`` is how likely the pose is right, this how precise it is)
+    gaze_sigma_deg: float | None = None
 
     def validate(self) -> None:
+        if self.gaze_sigma_deg is not None and not (math.isfinite(self.gaze_sigma_deg) and self.gaze_sigma_deg >= 0):
+            raise ValueError(f"gaze_sigma_deg {self.gaze_sigma_deg} is not a finite non-negative angle")
         if self.tracked and (self.center_mm is None or self.normal is None):
             raise ValueError("tracked eye pose needs center_mm and normal")
         if self.center_mm is not None:

@@ -24,13 +24,18 @@ from typing import Any
 import msgspec
 import pytest
 
-from irisnav.tools.orlab import ROOT, OrLab, make_certs, open_orlab, write_settings
+from irisnav.tools.orlab import OrLab, make_certs, open_orlab, write_settings
 from schemas import ArmEnable, ArmTarget, EyePose, Header, Message
 from schemas.arm import Pose, Quaternion, Vector3
 from services.common.bus import add_bus_args
 from services.common.run import add_service_args, open_service, service_main
 
-__all__ = ["ROOT", "Rig", "certs", "ensure_tools", "make_rig", "rig"]
+__all__ = ["DEPLOY", "GRAPH", "MAKE_CERTS", "ROOT", "Rig", "certs", "ensure_tools", "make_rig", "rig"]
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+GRAPH = DEPLOY / "or.toml"
+MAKE_CERTS = DEPLOY / "tls" / "make-certs.sh"
 
 
 # ---- the publisher agent (a process inside a namespace) -------------------------------------------------
@@ -105,7 +110,7 @@ def ensure_tools(extra: dict[str, str] | None = None) -> None:
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A test CA and one certificate per identity, made by deploy/tls/make-certs.sh."""
     ensure_tools()
-    return make_certs(tmp_path_factory.mktemp("tls"))
+    return make_certs(tmp_path_factory.mktemp("tls"), deploy=DEPLOY)
 
 
 @dataclass
@@ -146,7 +151,7 @@ class Rig(OrLab):
 
 @contextmanager
 def make_rig(tmp: Path, certs: Path, source: str = "synthetic-arm:arm640sweep") -> Iterator[Rig]:
-    with open_orlab(tmp, certs, write_settings(tmp / "settings.toml", tmp / "or1.mcap", source)) as lab:
+    with open_orlab(tmp, certs, write_settings(tmp / "settings.toml", tmp / "or1.mcap", source), DEPLOY) as lab:
         yield Rig(lab.lab, lab.dep, lab.logs, lab.certs)
 
 

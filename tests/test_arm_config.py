@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from services.arm.config import ArmConfig, ArmConfigError
-from services.arm.core import rpy_to_matrix
 from services.arm.node import ArmNode
+from services.common.transforms import rpy_to_matrix
 
 
 def test_defaults_are_valid_and_match_the_issue() -> None:

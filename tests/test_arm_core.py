@@ -14,16 +14,18 @@ from services.arm.core import (
     camera_target,
     eye_in_base,
     gaze_error,
+    limit_step,
+    tcp_target,
+)
+from services.common.transforms import (
     interpolate,
     invert,
-    limit_step,
     matrix_to_rotvec,
     pose_delta,
     pose_from_msg,
     pose_to_msg,
     rotvec_to_matrix,
     rpy_to_matrix,
-    tcp_target,
     transform,
     transform_from_xyz_rpy,
 )

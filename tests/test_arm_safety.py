@@ -19,9 +19,10 @@ from schemas.base import Header, Message
 from schemas.eye import EyePose
 from services.arm.backend import BackendState, MoveCommand, ServoCommand, StopCommand, apply_commands
 from services.arm.config import ArmConfig
-from services.arm.core import EyeInBase, FloatArray, gaze_error, invert, pose_delta, pose_from_msg
+from services.arm.core import EyeInBase, FloatArray, gaze_error
 from services.arm.node import ArmNode
 from services.arm.sim import SimUR5e
+from services.common.transforms import invert, pose_delta, pose_from_msg
 
 DT_NS = 8_000_000  # 125 Hz
 EYE_EVERY = 4  # an eye pose every 4 ticks: ~31 Hz
@@ -289,7 +290,8 @@ def test_jump_is_rejected_and_the_arm_holds() -> None:
     rig.eye = EyeInBase(rig.eye.center + np.array([40.0, 0.0, 0.0]), rig.eye.normal)  # 40 mm > 25 mm
     rig.run(1.5)
     assert rig.moved_since(held) < 0.05  # did not follow the jump
-    assert rig.node.counters["rejected.jump"] > 40
+    # held back as inconsistent with the recent poses first (its eyeball centre moved 40 mm), then as a jump
+    assert rig.node.counters["rejected.inconsistent_pose"] >= 5 and rig.node.counters["rejected.jump"] > 25
     st = rig.last_state()
     assert st.limit == "jump" and st.mode == "holding"
     rig.enable()  # the operator acknowledges: the new position is accepted

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from services.arm.backend import MotionRefused
-from services.arm.core import pose_delta, rpy_to_matrix, transform
 from services.arm.sim import HOME_Q, JOINT_SPEED_MAX, SimUR5e, forward_kinematics, inverse_kinematics
+from services.common.transforms import pose_delta, rpy_to_matrix, transform
 
 DT = 1.0 / 125.0
 

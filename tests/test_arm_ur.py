@@ -22,9 +22,9 @@ import pytest
 
 from services.arm.backend import ArmConnectError, MotionRefused
 from services.arm.config import ArmConfig
-from services.arm.core import pose_delta, pose_from_rotvec, rotvec_to_matrix
 from services.arm.ur import Backoff, UrBackend, from_ur, to_ur
 from services.arm.ur_worker import RECEIVE_VARIABLES
+from services.common.transforms import pose_delta, pose_from_rotvec, rotvec_to_matrix
 from tests.rtde_server import (
     RTDE_PORT,
     SAFETY_BIT_EMERGENCY_STOP,

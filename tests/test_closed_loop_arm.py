@@ -1,6 +1,6 @@
 """What the closed loop needs from the arm: translation and rotation move together, so an eye-in-hand camera
-swinging around the eye keeps it in view; and wrong picks of the pose's two-fold ambiguity (which the loop meets
-near every frontal view) are seen through by tracking the eyeball centre in the base frame."""
+swinging around the eye keeps it in view; and a pose that disagrees with the recent ones (its eyeball centre, which
+stays put in the base frame while the eye turns, elsewhere) is held back."""
 
 from __future__ import annotations
 
@@ -10,17 +10,14 @@ import msgspec
 import numpy as np
 import pytest
 
+from schemas.base import Header
 from schemas.eye import EyePose
-from services.arm.core import (
-    EyeInBase,
-    Limits,
-    at_rest,
-    limit_step,
-    mirror_normal,
-    pose_delta,
-    rpy_to_matrix,
-    transform,
-)
+from services.arm import safety
+from services.arm.config import ArmConfig
+from services.arm.core import EyeInBase, Limits, at_rest, limit_step
+from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.common.transforms import pose_delta, rpy_to_matrix, transform
+from services.pose.core import mirror_normal
 from tests.test_arm_safety import Rig
 
 LIM = Limits(v_max=50.0, w_max=math.radians(20.0), a_max=100.0, alpha_max=math.radians(40.0))
@@ -71,84 +68,87 @@ def test_a_camera_swinging_30_degrees_around_the_eye_keeps_it_near_the_image_cen
     assert max(off_axis) < 4.0
 
 
-# ---- the pose's two-fold ambiguity, seen from the arm -------------------------------------------------------------
+# ---- the arm checks a pose against the recent ones -----------------------------------------------------------------
 
-LIMBUS_DEPTH_MM = math.sqrt(12.0**2 - 5.9**2)
-
-
-def _as_pose_stage(msg: EyePose, normal: np.ndarray) -> EyePose:
-    """The message with this normal and the eyeball centre the pose stage would publish with it."""
-    c = np.array(msg.center_mm)
-    return msgspec.structs.replace(msg, normal=tuple(float(v) for v in normal),
-                                   eyeball_center_mm=tuple(float(v) for v in c - LIMBUS_DEPTH_MM * normal))
+LIMBUS_DEPTH_MM = math.sqrt(EYEBALL_RADIUS_MM**2 - IRIS_RADIUS_MM**2)
 
 
 def _wrong_picks_after(rig: Rig, seconds: float) -> None:
-    """From ``seconds`` on, every pose carries the mirror solution (as a bad sclera cue would make pose choose)."""
+    """From ``seconds`` on, every pose carries the mirror solution (a pose stage that picked wrong)."""
     t_wrong = rig.now_ns + round(seconds * 1e9)
 
     def override(msg: EyePose) -> EyePose:
-        n = np.array(msg.normal)
-        return _as_pose_stage(msg, mirror_normal(np.array(msg.center_mm), n) if rig.now_ns >= t_wrong else n)
+        if rig.now_ns < t_wrong:
+            return msg
+        n = mirror_normal(np.array(msg.center_mm), np.array(msg.normal))
+        return msgspec.structs.replace(msg, normal=tuple(float(v) for v in n))
 
     rig.eye_override = override
 
 
-def test_mirror_normal_is_the_circle_poses_other_solution() -> None:
-    c = np.array([12.0, -8.0, 215.0])
-    los = c / np.linalg.norm(c)
-    n = rpy_to_matrix(math.radians(14.0), math.radians(-6.0), 0.0) @ -los
-    m = mirror_normal(c, n)
-    # same angle to the line of sight, on the other side of it, in the plane of both
-    assert float(m @ los) == pytest.approx(float(n @ los), abs=1e-12)
-    assert abs(float(np.linalg.det(np.column_stack([n, m, los])))) < 1e-12  # coplanar
-    assert np.allclose(mirror_normal(c, m), n, atol=1e-12)
-    assert np.allclose(n + m, 2.0 * float(n @ los) * los, atol=1e-12)
+def test_a_pose_whose_eyeball_centre_jumps_is_held_back_and_the_arm_does_not_follow_it() -> None:
+    """The mirror solution of a 10 deg view puts the eyeball centre 3.6 mm away and the gaze 20 deg off: held back
+    (while the agreeing poses are recent) and then, as a 20 deg jump of the target, refused for good."""
+    rig = Rig(consistency_mm=2.0)
+    _wrong_picks_after(rig, 0.6)
+    rig.enable()
+    rig.run(0.6)
+    error_then = rig.error()[1]
+    rig.run(2.4)
+    assert rig.node.counters[f"rejected.{safety.INCONSISTENT}"] >= 10
+    assert rig.node.counters["accepted"] >= 10  # before the wrong picks
+    # it finished the move the good poses asked for, and did not turn towards the mirror solution
+    assert rig.error()[1] <= error_then
+    assert rig.states[-1].mode == "holding"
 
 
-def test_the_arm_sees_through_wrong_ambiguity_picks_by_tracking_the_eyeball_centre() -> None:
+def test_poses_of_an_eye_turning_about_its_centre_are_consistent() -> None:
+    """A quick turn of the gaze is about the fixed eyeball centre: no pose is held back for it."""
     rig = Rig()
-    _wrong_picks_after(rig, 0.3)
+    ball = rig.eye.center - LIMBUS_DEPTH_MM * rig.eye.normal
     rig.enable()
-    rig.run(6.0)
-    assert rig.node.counters["ambiguity_flipped"] > 30
-    distance, error, off_axis = rig.error()
-    assert error < 1.0 and abs(distance - 210.0) < 1.0 and off_axis < 5.0
+    rig.run(3.0)
+    turned = rpy_to_matrix(math.radians(3.0), 0.0, 0.0) @ rig.eye.normal  # (bigger: a jump the arm refuses)
+    rig.eye = EyeInBase(ball + LIMBUS_DEPTH_MM * turned, turned)
+    rig.run(1.5)
+    assert rig.node.counters[f"rejected.{safety.INCONSISTENT}"] == 0
+    assert rig.error()[1] < 1.0
 
 
-def test_without_the_eyeball_centre_wrong_picks_lead_the_arm_away() -> None:
-    rig = Rig(eyeball_tracking=False)
-    _wrong_picks_after(rig, 0.3)
+def test_a_lasting_move_of_the_eye_is_taken_up_once_the_old_poses_have_aged_out() -> None:
+    rig = Rig(consistency_mm=2.0, consistency_window_s=0.3)
     rig.enable()
-    rig.run(6.0)
-    assert rig.node.counters["ambiguity_flipped"] == 0
-    assert rig.error()[1] > 5.0  # it turned towards the mirror solution, away from the eye
+    rig.run(0.5)
+    rig.eye = EyeInBase(rig.eye.center + np.array([4.0, 0.0, 0.0]), rig.eye.normal)  # the head moved 4 mm
+    rig.run(2.0)
+    held = rig.node.counters[f"rejected.{safety.INCONSISTENT}"]
+    assert 3 <= held <= 15  # about the window's worth of frames, then the new place is the reference
+    assert rig.error()[1] < 1.0 and abs(rig.error()[0] - 210.0) < 1.0
 
 
-def test_the_eyeball_centre_is_learnt_from_oblique_views_and_forgotten_at_enable_and_after_a_gap() -> None:
-    for forget in ("enable", "gap"):
-        rig = Rig(eyeball_reset_s=0.5)
-        rig.eye_override = lambda m: _as_pose_stage(m, np.array(m.normal))
-        rig.enable()
-        rig.run(0.5)  # the eye is seen 10 deg off the camera's axis at first: oblique
-        ball = rig.node.eyeball_at(rig.now_ns)
-        assert ball is not None
-        true_center = rig.eye.center - LIMBUS_DEPTH_MM * rig.eye.normal
-        # to within the rig's one-tick lag between the pose the eye is seen from and the one the node looks up
-        assert np.linalg.norm(ball.center - true_center) < 0.3
-        if forget == "enable":
-            rig.enable()
-        else:
-            rig.sending = False
-            rig.run(0.6)
-        assert rig.node.eyeball_at(rig.now_ns) is None
+def test_the_implied_eyeball_centre_uses_the_poses_own_depth_when_plausible() -> None:
+    T = transform(np.eye(3), np.array([10.0, 0.0, 0.0]))
+    eye = EyePose(header=Header(1, 1), tracked=True, center_mm=(0.0, 0.0, 200.0), normal=(0.0, 0.0, -1.0),
+                  eyeball_center_mm=(0.0, 0.0, 212.0), confidence=0.9)
+    assert np.allclose(safety.implied_eyeball(T, eye), [10.0, 0.0, 212.0])
+    implausible = msgspec.structs.replace(eye, eyeball_center_mm=(0.0, 0.0, 900.0))
+    assert np.allclose(safety.implied_eyeball(T, implausible), [10.0, 0.0, 200.0 + LIMBUS_DEPTH_MM])
+    assert safety.check_consistency(np.zeros(3), [], ArmConfig()) == ""
+    assert safety.check_consistency(np.array([6.0, 0.0, 0.0]), [np.zeros(3)] * 3, ArmConfig()) == safety.INCONSISTENT
 
 
-def test_near_frontal_views_do_not_teach_the_eyeball_centre() -> None:
+def test_the_first_target_after_an_enable_needs_a_surer_pose() -> None:
+    """The first target is the reference of the jump limits: a barely confident (maybe wrong) pose must not set it."""
     rig = Rig()
-    cam = rig.camera()
-    rig.eye = EyeInBase(rig.eye.center, -cam[:3, 2])  # facing the camera (3 deg off its line of sight at most)
-    rig.eye_override = lambda m: _as_pose_stage(m, np.array(m.normal))
+    rig.confidence = 0.7  # above min_confidence 0.5, below acquire_min_confidence 0.8
     rig.enable()
-    rig.run(1.0)
-    assert rig.node.eyeball_at(rig.now_ns) is None and rig.error()[1] < 0.1
+    rig.run(0.5)
+    assert rig.node.counters[f"rejected.{safety.UNSURE_ACQUIRE}"] >= 10 and not rig.targets
+    assert rig.last_state().mode == "idle"
+    rig.confidence = 0.9
+    rig.run(0.3)
+    assert rig.targets
+    rig.confidence = 0.7  # once acquired, min_confidence applies
+    n = len(rig.targets)
+    rig.run(0.3)
+    assert len(rig.targets) > n

@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 
 from schemas import ArmState, Header, Pose, Quaternion, Vector3
-from services.arm.core import matrix_from_quat, pose_to_msg
 from services.arm.sim import HOME_Q, forward_kinematics
-from services.capture.closedloop import ArmFollowingSource, BadPose, invert, pose_matrix, rig_pose
+from services.capture.closedloop import ArmFollowingSource, rig_pose
 from services.capture.sources import ArmFollower, open_source
 from services.common.errors import BadInput
-from services.sim.model import rot_x, rot_y, rot_z
+from services.common.transforms import invert, pose_to_msg, rot_x, rot_y, rot_z
 from services.sim.scenes import (
     ARM_SCENARIOS,
     SCENES,
@@ -113,17 +112,6 @@ def test_rig_pose_gives_the_start_pose_and_keeps_the_turning_axis_for_any_camera
         x_ref = np.array([1.0, 0.0, 0.0]) - R[0, 2] * R[:3, 2]  # base x off the optical axis
         assert float(T[:3, 0] @ x_ref / np.linalg.norm(x_ref)) == pytest.approx(1.0, abs=1e-9)
         assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
-
-
-def test_pose_matrix_reads_arm_poses_and_refuses_bad_ones() -> None:
-    q = (0.1, -0.3, 0.5, 0.806225774829855)
-    T = pose_matrix(Pose(Vector3(1.0, 2.0, 3.0), Quaternion(*q)))
-    assert np.allclose(T[:3, :3], matrix_from_quat(*q), atol=1e-12)
-    assert np.allclose(T[:3, 3], [1.0, 2.0, 3.0])
-    with pytest.raises(BadPose, match="unit quaternion"):
-        pose_matrix(Pose(Vector3(1.0, 2.0, 3.0), Quaternion(0.0, 0.0, 0.0, 2.0)))
-    with pytest.raises(BadPose):
-        pose_matrix(Pose(Vector3(float("nan"), 2.0, 3.0), Quaternion(0.0, 0.0, 0.0, 1.0)))
 
 
 def test_unusable_arm_states_are_counted_and_reading_needs_a_pose() -> None:

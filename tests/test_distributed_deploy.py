@@ -12,11 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from irisnav.deploy import load_deployment
+from irisnav.graph import load_graph
 from irisnav.status import expected_services
-from irisnav.tools.orlab import GRAPH, ROOT
 from services.common.bus import TlsFiles, add_bus_args, tls_from_args, zenoh_config
 from services.common.errors import BadInput
+from tests.netns import GRAPH, ROOT
 
 UNIT = ROOT / "deploy" / "systemd" / "irisnav@.service"
 
@@ -58,7 +58,7 @@ def test_bad_graphs_are_one_clear_line(tmp_path: Path) -> None:
     noroute.write_text('router = "tls/x:7447"\n[[machine]]\nname = "a"\nzenoh_config = "z.json5"\n'
                        '[[machine.service]]\nname = "arm"\nargs = ["-m", "services.arm"]\n')
     with pytest.raises(BadInput, match="exactly one service must be the router"):
-        load_deployment(noroute)
+        load_graph(noroute)
 
 
 def test_the_systemd_template_verifies_and_restarts_on_failure_after_the_network(tmp_path: Path) -> None:

@@ -13,11 +13,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from irisnav.deploy import load_deployment
-from irisnav.tools.orlab import GRAPH, MAKE_CERTS, ROOT, ROUTER_IP, Watcher
+from irisnav.graph import load_graph
+from irisnav.tools.orlab import ROUTER_IP, Watcher
 from schemas import DecodeError, decode_any
 from services.recorder.mcaplog import LogReader
-from tests.netns import Rig, certs, ensure_tools, rig  # noqa: F401
+from tests.netns import GRAPH, MAKE_CERTS, ROOT, Rig, certs, ensure_tools, rig  # noqa: F401
 
 ZENOH = ROOT / "deploy" / "zenoh"
 KEY = "irisnav/or1/cam0/{}"
@@ -78,7 +78,7 @@ def _allowed(acl: dict[str, Any], identity: str, message: str, flow: str, key: s
 
 
 def test_machine_configs_are_mutual_tls_only_and_each_arm_key_has_one_writer() -> None:
-    dep = load_deployment(GRAPH)
+    dep = load_graph(GRAPH)
     configs = {n: _config(n) for n in ("router", "camera-pc", "vision-pc", "robot-pc")}
     endpoints = [dep.router] + [m.connect for m in dep.machine if m.connect]
     for name, c in configs.items():

@@ -1,54 +1,38 @@
 """Imports run one way: schemas <- services.common <- services.sim (the simulated world) <- the stages <- the
-irisnav tools. No stage imports another stage; nothing below the tools imports irisnav (read from the source)."""
+irisnav tools; no stage imports another stage; nothing below the tools imports irisnav (docs/ARCHITECTURE.md §4).
+
+The rules are import-linter contracts in pyproject.toml, which `make lint` checks with `lint-imports` (direct
+and indirect imports, at any depth of a function). This runs them with the tests too, and checks what
+import-linter cannot: that the contracts name every package under services/, so a new one is not left out."""
 
 from __future__ import annotations
 
-import ast
+import subprocess
+import sys
+import tomllib
 from pathlib import Path
-
-import pytest
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = ("capture", "detect", "fit", "pose", "arm", "recorder")
+LIBRARIES = {"services.common", "services.sim"}
 
 
-def imports_of(path: Path) -> set[str]:
-    out: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.Import):
-            out |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
-    return out
+def contracts() -> dict[str, dict[str, Any]]:
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    return {c["id"]: c for c in config["contracts"]}
 
 
-def project(mods: set[str]) -> set[str]:
-    return {m for m in mods if m.split(".")[0] in ("schemas", "services", "irisnav")}
+def test_the_import_contracts_hold() -> None:
+    lint_imports = Path(sys.executable).with_name("lint-imports")
+    assert lint_imports.exists(), "import-linter is a dev dependency: pip install -e '.[dev]'"
+    r = subprocess.run([str(lint_imports), "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
 
 
-def layer_of(module: str) -> str:
-    parts = module.split(".")
-    if parts[0] in ("schemas", "irisnav"):
-        return parts[0]
-    return f"services.{parts[1]}" if len(parts) > 1 else "services"
-
-
-ALLOWED: dict[str, tuple[str, ...]] = {
-    "schemas": ("schemas",),
-    "services.common": ("schemas", "services.common"),
-    "services.sim": ("schemas", "services.common", "services.sim"),
-    **{f"services.{s}": ("schemas", "services.common", "services.sim", f"services.{s}") for s in STAGES},
-}
-
-
-@pytest.mark.parametrize("layer", sorted(ALLOWED))
-def test_imports_run_one_way(layer: str) -> None:
-    folder = ROOT.joinpath(*layer.split("."))
-    files = sorted(folder.rglob("*.py"))
-    assert files, f"no modules in {folder}"
-    bad = []
-    for f in files:
-        for m in project(imports_of(f)):
-            if layer_of(m) not in ALLOWED[layer]:
-                bad.append(f"{f.relative_to(ROOT)} imports {m}")
-    assert not bad, "\n".join(bad)
+def test_the_contracts_name_every_package_under_services() -> None:
+    packages = {f"services.{p.parent.name}" for p in (ROOT / "services").glob("*/__init__.py")}
+    c = contracts()
+    layered = {m.strip() for layer in c["layers"]["layers"] for m in layer.split(":")}
+    assert packages <= layered, f"not in a layer: {sorted(packages - layered)}"
+    assert set(c["stages"]["modules"]) == packages - LIBRARIES, "every stage is independent of the others"
+    assert set(c["no-tools-below"]["source_modules"]) == {"services", "schemas"}

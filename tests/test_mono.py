@@ -13,10 +13,10 @@ from irisnav.inproc import InprocGraph, Stage
 from schemas import CompressedImage, IrisFit, RawImage, Regions
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode, is_gray
-from services.capture.synthetic import calibration_of
-from services.common.images import compressed_is_mono, compressed_size
+from services.common.calibration import calibration_of
+from services.common.images import compressed_is_mono, compressed_size, is_mono
 from services.detect.config import DetectConfig
-from services.detect.node import DetectNode, is_mono, open_detector
+from services.detect.node import DetectNode, open_detector
 from services.fit.config import FitConfig
 from services.fit.node import FitNode
 from services.sim import get_scene

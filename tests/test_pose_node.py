@@ -103,7 +103,8 @@ def test_static_eye_is_exact_through_the_filter() -> None:
     assert pose.normal is not None and pose.center_mm is not None
     assert angle_between_deg(np.array(pose.normal), n) < 1e-5
     assert np.linalg.norm(np.array(pose.center_mm) - (EYEBALL + DEPTH * n)) < 1e-6
-    assert pose.confidence == pytest.approx(0.9, abs=1e-3)  # the ambiguity log-odds reach 8 in five frames
+    # the ambiguity log-odds reach 8 in five frames; an oblique view: the gaze is sharp (its factor > 0.99)
+    assert pose.confidence == pytest.approx(0.9, abs=1e-3)
 
 
 def test_near_frontal_uses_continuity() -> None:
@@ -133,7 +134,7 @@ def test_repeated_camera_info_keeps_the_history_a_new_one_restarts_it() -> None:
     node.handle("camera_info", calibration(), now_ns=0)
     pose = one_eye(node, fit_for(4, EYEBALL, n))
     assert node.counters["filter_reset"] == 1  # only the first frame started it
-    assert pose.ambiguity == "sclera" and pose.confidence == pytest.approx(0.9, abs=2e-3)
+    assert pose.ambiguity == "sclera" and pose.confidence == pytest.approx(0.9, abs=1e-3)
     fx_changed = (1500.0, 0.0, 959.5, 0.0, 1500.0, 539.5, 0.0, 0.0, 1.0)
     node.handle("camera_info", calibration(K=fx_changed), now_ns=0)
     one_eye(node, fit_for(5, EYEBALL, n))

@@ -21,9 +21,10 @@ import pytest
 from schemas import ArmEnable, ArmState, EyePose, Header, encode
 from services.arm.backend import BackendState, MoveCommand, ServoCommand, StopCommand
 from services.arm.config import ArmConfig
-from services.arm.core import EyeInBase, FloatArray, pose_delta, pose_from_msg
+from services.arm.core import EyeInBase, FloatArray
 from services.arm.sim import SimUR5e
 from services.common.bus import Inbox, Received
+from services.common.transforms import pose_delta, pose_from_msg
 from tests.test_arm_safety import Rig, _normal
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -308,8 +309,9 @@ def test_a_robot_that_does_not_follow_is_stopped(mode: str) -> None:
 # ---- 5. small steps add up ----------------------------------------------------------------------------------------
 def test_small_steps_cannot_walk_the_target_away() -> None:
     """Poses 24 mm apart (each under the 25 mm jump limit) at the pose rate: the target may move at most the jump
-    allowance plus max_target_speed_mm_s per second, not 24 mm per pose."""
-    rig = RedRig()
+    allowance plus max_target_speed_mm_s per second, not 24 mm per pose. (The rate rule alone: with the default
+    consistency check these poses, whose eyeball centre moves 24 mm a pose, are held back before it.)"""
+    rig = RedRig(consistency_mm=1000.0)
     rig.enable()
     rig.run(5.0)
     start = pose_from_msg(rig.targets[-1].tcp)

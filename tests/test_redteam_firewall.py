@@ -29,11 +29,11 @@ from pathlib import Path
 
 import pytest
 
-from irisnav.deploy import load_deployment
+from irisnav.graph import load_graph
 from irisnav.tools.netns import NetLab
-from irisnav.tools.orlab import GRAPH, write_settings
+from irisnav.tools.orlab import write_settings
 from irisnav.tools.procs import stop
-from tests.netns import ROOT, ensure_tools
+from tests.netns import GRAPH, ROOT, ensure_tools
 
 README = (ROOT / "deploy/README.md").read_text()
 ROUTER_PORT = 7447
@@ -183,8 +183,8 @@ def test_the_documented_firewall_passes_loopback_consoles_and_the_estop_and_drop
     # the deployment itself, started after the rules: the router on the vision PC, the arm on the robot PC
     certs = readme_make_certs(tmp_path / "or1-tls")
     settings = write_settings(tmp_path / "settings.toml", tmp_path / "or1.mcap")
-    dep = load_deployment(GRAPH, router=f"tls/{vision}:{ROUTER_PORT}", tls_dir=str(certs), settings=str(settings),
-                          lease_ms=1000)
+    dep = load_graph(GRAPH, router=f"tls/{vision}:{ROUTER_PORT}", tls_dir=str(certs), settings=str(settings),
+                     lease_ms=1000)
     for name in ("router", "arm"):
         net.spawn(dep.machine_of(name), dep.argv(name)[1:], logs / f"{name}.log")
 

@@ -209,7 +209,7 @@ def test_a_small_jpeg_claiming_6000x6000_is_refused_before_decoding(monkeypatch:
         decoded.append(len(buf))
         return real(buf, flags)
 
-    monkeypatch.setattr(detect_node.cv2, "imdecode", spy)
+    monkeypatch.setattr(cv2, "imdecode", spy)  # frames are decoded in services.common.images
     det = SimpleNamespace(names={0: "iris", 1: "sclera"}, iris_id=0, sclera_id=1, detect=lambda img: [])
     node = detect_node.DetectNode(DetectConfig(), det)  # type: ignore[arg-type]
     node.handle("camera_info", msgspec.structs.replace(CAL, width=640, height=480), 0)

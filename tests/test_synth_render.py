@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from services.common.geometry import Intrinsics
+from services.common.transforms import look_at, rot_x, rot_y, rot_z, transform
 from services.sim.appearance import Bar, Disc, Lids, ideal_appearance
 from services.sim.errors import SynthError
-from services.sim.model import EyeState, look_at, make_pose, rot_x, rot_y, rot_z
+from services.sim.model import EyeState
 from services.sim.render import render
 from services.sim.scenes import get_scene
 
@@ -133,7 +134,7 @@ def test_moving_the_whole_world_changes_nothing() -> None:
     scene = get_scene("paper360")
     spec = scene.spec(100)
     T_cam_world = look_at(np.array([30.0, -20.0, -10.0]), spec.eye.eyeball_center_mm)
-    G = make_pose(rot_z(20.0) @ rot_x(-35.0), np.array([100.0, -50.0, 20.0]))
+    G = transform(rot_z(20.0) @ rot_x(-35.0), np.array([100.0, -50.0, 20.0]))
     e = spec.eye
     moved = replace(e, eyeball_center_mm=G[:3, :3] @ e.eyeball_center_mm + G[:3, 3], gaze=G[:3, :3] @ e.gaze,
                     head_rotation=G[:3, :3] @ e.head_rotation)

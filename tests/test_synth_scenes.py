@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from services.common.transforms import look_at
 from services.sim.errors import SynthError
-from services.sim.model import look_at
 from services.sim.scenes import SCENES, get_scene
 
 

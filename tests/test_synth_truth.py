@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from services.common.geometry import Intrinsics
+from services.common.transforms import rot_x, rot_y
 from services.sim.appearance import ideal_appearance
-from services.sim.model import EyeState, rot_x, rot_y
+from services.sim.model import EyeState
 from services.sim.render import render
 
 FACING = np.array([0.0, 0.0, -1.0])

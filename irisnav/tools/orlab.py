@@ -2,7 +2,8 @@
 :mod:`irisnav.tools.netns`): test certificates, the services started in their machines with mutual
 TLS, the operator's ``irisnav status --watch`` as an event recorder, and operator commands.
 Shared by the distributed tests and ``irisnav bench faults``; needs root, iproute2 and openssl,
-and the repository's deploy/ folder.
+and a deploy/ folder like the repository's (or.toml, zenoh/, tls/make-certs.sh): the one given, else the
+current folder's ``deploy/`` (run from a checkout).
 """
 
 from __future__ import annotations
@@ -17,21 +18,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from irisnav.deploy import Deployment, load_deployment
+from irisnav.graph import Graph, load_graph
 from irisnav.tools.netns import NetLab
 
-ROOT = Path(__file__).resolve().parents[2]
-GRAPH = ROOT / "deploy" / "or.toml"
-MAKE_CERTS = ROOT / "deploy" / "tls" / "make-certs.sh"
 ROUTER_IP = "10.200.0.1"  # the first machine added: the vision PC
 MACHINES = ("vision-pc", "camera-pc", "robot-pc", "intruder")
 IDENTITIES = ("router", "capture", "detect", "fit", "pose", "recorder", "arm", "operator", "intruder")
 
 
-def make_certs(out: Path, identities: tuple[str, ...] = IDENTITIES) -> Path:
-    """A test CA and one certificate per identity (deploy/tls/make-certs.sh); the router's names
+def deploy_dir(path: str | Path | None = None) -> Path:
+    """The deploy/ folder the lab reads: ``path``, else ``./deploy`` (the checkout's, when run from one)."""
+    return Path(path) if path is not None else Path.cwd() / "deploy"
+
+
+def make_certs(out: Path, identities: tuple[str, ...] = IDENTITIES, deploy: str | Path | None = None) -> Path:
+    """A test CA and one certificate per identity (``deploy``'s tls/make-certs.sh); the router's names
     are the lab's vision PC address and localhost."""
-    subprocess.run([str(MAKE_CERTS), str(out), "--router-san", f"IP:{ROUTER_IP},DNS:localhost,IP:127.0.0.1",
+    script = deploy_dir(deploy) / "tls" / "make-certs.sh"
+    subprocess.run([str(script), str(out), "--router-san", f"IP:{ROUTER_IP},DNS:localhost,IP:127.0.0.1",
                     *identities], check=True, capture_output=True, timeout=60)
     return out
 
@@ -41,7 +45,7 @@ class OrLab:
     """The lab's machines running the services of deploy/or.toml (with the settings it was given)."""
 
     lab: NetLab
-    dep: Deployment
+    dep: Graph
     logs: Path
     certs: Path
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
@@ -166,10 +170,11 @@ def write_settings(path: Path, mcap: Path, source: str = "synthetic-arm:arm640sw
 
 
 @contextmanager
-def open_orlab(tmp: Path, certs: Path, settings: Path) -> Iterator[OrLab]:
-    """vision-pc (10.200.0.1), camera-pc, robot-pc and an intruder machine; nothing started yet."""
-    dep = load_deployment(GRAPH, router=f"tls/{ROUTER_IP}:7447", tls_dir=str(certs), settings=str(settings),
-                          lease_ms=1000)
+def open_orlab(tmp: Path, certs: Path, settings: Path, deploy: str | Path | None = None) -> Iterator[OrLab]:
+    """vision-pc (10.200.0.1), camera-pc, robot-pc and an intruder machine, running ``deploy``'s or.toml;
+    nothing started yet."""
+    dep = load_graph(deploy_dir(deploy) / "or.toml", "machines", router=f"tls/{ROUTER_IP}:7447", tls_dir=str(certs),
+                     settings=str(settings), lease_ms=1000)
     logs = tmp / "logs"
     logs.mkdir(exist_ok=True)
     with NetLab() as lab:

@@ -20,7 +20,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from services.common.anatomy import EYEBALL_RADIUS_MM
 from services.common.geometry import Intrinsics
+from services.common.transforms import rot_x, rot_y, rot_z
 from services.sim.appearance import (
     BACKDROP_COLORS,
     BACKDROP_KINDS,
@@ -42,7 +44,7 @@ from services.sim.domains import (
     surgical_props,
 )
 from services.sim.errors import SynthError
-from services.sim.model import EyeState, rot_x, rot_y, rot_z
+from services.sim.model import EyeState
 from services.sim.render import render
 from services.sim.textures import make_textures
 from services.sim.truth import Truth
@@ -249,7 +251,8 @@ def _camera(w: int, h: int, f: float) -> Intrinsics:
 
 
 def _eye_facing(rng: np.random.Generator, cam: Intrinsics, uv: tuple[float, float], iris_px: float, r_mm: float,
-                turn_deg: tuple[float, float], roll_deg: float, pupil_mm: float, ball_mm: float = 12.0) -> EyeState:
+                turn_deg: tuple[float, float], roll_deg: float, pupil_mm: float,
+                ball_mm: float = EYEBALL_RADIUS_MM) -> EyeState:
     """An eye whose iris (``iris_px`` across when facing the camera) is centred near ``uv``, its gaze turned
     from the camera by up to ``turn_deg`` (about y, about x) and its head rolled by ``roll_deg``."""
     z = cam.fx * 2 * r_mm / iris_px

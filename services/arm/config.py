@@ -8,7 +8,8 @@ from typing import Literal
 import msgspec
 import numpy as np
 
-from services.arm.core import FloatArray, transform_from_xyz_rpy
+from services.common.anatomy import STANDOFF_MM
+from services.common.transforms import FloatArray, transform_from_xyz_rpy
 
 Vec3 = tuple[float, float, float]
 
@@ -19,7 +20,7 @@ class ArmConfigError(ValueError):
 
 class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # controller
-    standoff_mm: float = 210.0
+    standoff_mm: float = STANDOFF_MM
     mode: Literal["servo", "step"] = "servo"
     control_rate_hz: float = 125.0
     smoothing_tau_s: float = 0.08
@@ -39,25 +40,21 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # an operator command (enable) must have been issued within ``command_max_age_s`` by the robot PC's clock
     command_max_age_s: float = 10.0
     min_confidence: float = 0.5
+    # the first target after an enable is the reference every later one is held to (the jump limits): it needs a
+    # surer pose than the rest (a barely confident wrong pick would make every right pose after it a jump)
+    acquire_min_confidence: float = 0.8
     max_gaze_angle_deg: float = 60.0
     min_eye_distance_mm: float = 120.0
     max_eye_distance_mm: float = 450.0
-    # the eye turns about an eyeball centre that stays put in the base frame while the camera moves: track it from
-    # oblique views (at least eyeball_min_tilt_deg off the line of sight, where the pose's normal is sharp and its
-    # mirror solution far off), inverse-variance weighted with memory eyeball_tau_s, forgotten after
-    # eyeball_reset_s without a pose and at a new enable; use it (1) against the pose's two-fold ambiguity: take
-    # the mirror solution when that puts the eyeball centre nearer the tracked one by eyeball_margin_mm; (2) for
-    # the gaze: the direction from the tracked centre to the iris centre, fused with the pose's normal by their
-    # expected errors (the normal's is normal_sigma_deg for a frontal view, where the ellipse hardly tells the
-    # tilt, less when oblique; the iris centre's is iris_center_sigma_mm across the line of sight). Give it
-    # unfiltered poses: a filter in the moving camera's frame lags; the arm smooths in the base frame anyway.
-    eyeball_tracking: bool = True
-    eyeball_min_tilt_deg: float = 6.0
-    eyeball_tau_s: float = 10.0
-    eyeball_margin_mm: float = 0.2
-    eyeball_reset_s: float = 1.0
-    normal_sigma_deg: float = 1.0
-    iris_center_sigma_mm: float = 0.05
+    # the one gaze estimator is the pose stage (it tracks the eyeball centre and resolves the ambiguity); the arm
+    # only checks that a pose agrees with the recent ones: the eye turns about an eyeball centre that stays put in
+    # the base frame, so a pose whose implied eyeball centre (iris centre minus the eyeball depth along the
+    # normal) lies more than consistency_mm from the median of those accepted in the last consistency_window_s
+    # is held back (``inconsistent_pose``: a wrong pick of the two-fold ambiguity, a mis-fit; the arm holds, and
+    # stops once no pose was accepted for stale_ms); only when the agreeing poses have aged out of the window is a
+    # lasting change (the head moved) taken up, still subject to every other rule (the jump limits among them)
+    consistency_mm: float = 5.0
+    consistency_window_s: float = 0.5
     # geometry limits
     workspace_min_mm: Vec3 = (-700.0, -700.0, -100.0)
     workspace_max_mm: Vec3 = (700.0, 700.0, 900.0)
@@ -105,11 +102,11 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                      "a_max_mm_s2", "alpha_max_deg_s2", "stale_ms", "min_eye_distance_mm", "max_jump_mm",
                      "max_jump_deg", "connect_timeout_s", "call_timeout_s", "reconnect_initial_s",
                      "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2",
-                     "eyeball_tau_s", "eyeball_reset_s", "normal_sigma_deg", "iris_center_sigma_mm",
+                     "consistency_mm", "consistency_window_s",
                      "max_pose_age_ms", "command_max_age_s", "max_target_speed_mm_s", "max_target_rate_deg_s",
                      "target_rate_window_s", "max_follow_error_mm", "max_follow_error_deg", "follow_window_ms"):
             _positive(name, getattr(self, name))
-        for name in ("smoothing_tau_s", "step_min_mm", "step_min_deg", "eyeball_margin_mm"):
+        for name in ("smoothing_tau_s", "step_min_mm", "step_min_deg"):
             _non_negative(name, getattr(self, name))
         _in_range("max_clock_skew_ms", self.max_clock_skew_ms, 0.0, 1000.0)
         _in_range("max_camera_tilt_deg", self.max_camera_tilt_deg, 0.0, 180.0)
@@ -119,8 +116,8 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         if self.max_pose_age_ms + self.max_clock_skew_ms > 2000.0:
             raise ArmConfigError("max_pose_age_ms + max_clock_skew_ms must stay below 2000 ms")
         _in_range("min_confidence", self.min_confidence, 0.0, 1.0)
+        _in_range("acquire_min_confidence", self.acquire_min_confidence, 0.0, 1.0)
         _in_range("max_gaze_angle_deg", self.max_gaze_angle_deg, 0.0, 90.0)
-        _in_range("eyeball_min_tilt_deg", self.eyeball_min_tilt_deg, 0.0, 60.0)
         _in_range("servo_lookahead_s", self.servo_lookahead_s, 0.03, 0.2)
         _in_range("servo_gain", self.servo_gain, 100.0, 2000.0)
         _in_range("rtde_frequency_hz", self.rtde_frequency_hz, 1.0, 500.0)

@@ -5,7 +5,8 @@ T_tcp_cam``). The camera frame is OpenCV's (x right, y down, z = optical axis fo
 gaze normal points out of the eye towards the camera.
 
 The controller puts the camera on the gaze axis at the stand-off distance, looking back along it
-(optical axis = reversed gaze normal), and keeps the camera's current roll about that axis.
+(optical axis = reversed gaze normal), and keeps the camera's current roll about that axis. The generic rotation
+and pose math (and the ``Pose`` message conversions) are in :mod:`services.common.transforms`.
 """
 
 from __future__ import annotations
@@ -14,123 +15,10 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
-from schemas.arm import Pose, Quaternion, Vector3
-
-FloatArray = NDArray[np.float64]
+from services.common.transforms import FloatArray, invert, matrix_to_rotvec, rotvec_to_matrix, transform
 
 _EPS = 1e-12
-
-
-# ---- rotations ------------------------------------------------------------------------------
-def _skew(v: FloatArray) -> FloatArray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def rotvec_to_matrix(rv: FloatArray) -> FloatArray:
-    """Rodrigues: an axis-angle rotation vector (radians) to a 3x3 rotation matrix."""
-    rv = np.asarray(rv, dtype=np.float64)
-    theta = float(np.linalg.norm(rv))
-    if theta < _EPS:
-        return np.eye(3) + _skew(rv)
-    k = _skew(rv / theta)
-    return np.eye(3) + math.sin(theta) * k + (1.0 - math.cos(theta)) * (k @ k)
-
-
-def matrix_to_rotvec(R: FloatArray) -> FloatArray:
-    """Inverse of :func:`rotvec_to_matrix`, angle in [0, pi], stable near 0 and pi."""
-    R = np.asarray(R, dtype=np.float64)
-    cos_t = max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))
-    theta = math.acos(cos_t)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if theta < 1e-6:
-        return w / 2.0
-    if math.pi - theta > 1e-4:
-        return w * (theta / (2.0 * math.sin(theta)))
-    # Near pi: the axis from the symmetric part (R = 2 k k^T - I), sign from the skew part.
-    S = (R + np.eye(3)) / 2.0
-    i = int(np.argmax(np.diag(S)))
-    axis = S[:, i] / math.sqrt(max(S[i, i], _EPS))
-    if float(np.dot(axis, w)) < 0.0:
-        axis = -axis
-    return axis * theta
-
-
-def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> FloatArray:
-    """Fixed-axis roll (x), pitch (y), yaw (z), radians: R = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def quat_from_matrix(R: FloatArray) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w) with w >= 0 of a rotation matrix."""
-    rv = matrix_to_rotvec(R)
-    theta = float(np.linalg.norm(rv))
-    if theta < _EPS:
-        return (0.0, 0.0, 0.0, 1.0)
-    axis = rv / theta * math.sin(theta / 2.0)
-    return (float(axis[0]), float(axis[1]), float(axis[2]), math.cos(theta / 2.0))
-
-
-def matrix_from_quat(x: float, y: float, z: float, w: float) -> FloatArray:
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-# ---- homogeneous transforms -----------------------------------------------------------------
-def transform(R: FloatArray, t: FloatArray) -> FloatArray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T
-
-
-def transform_from_xyz_rpy(xyz_mm: tuple[float, float, float], rpy_rad: tuple[float, float, float]) -> FloatArray:
-    return transform(rpy_to_matrix(*rpy_rad), np.asarray(xyz_mm, dtype=np.float64))
-
-
-def invert(T: FloatArray) -> FloatArray:
-    R, t = T[:3, :3], T[:3, 3]
-    return transform(R.T, -R.T @ t)
-
-
-def pose_from_rotvec(v: FloatArray) -> FloatArray:
-    """``[x, y, z, rx, ry, rz]`` (mm, axis-angle rad) to a 4x4 pose."""
-    v = np.asarray(v, dtype=np.float64)
-    return transform(rotvec_to_matrix(v[3:6]), v[:3])
-
-
-def pose_to_rotvec(T: FloatArray) -> FloatArray:
-    return np.concatenate([T[:3, 3], matrix_to_rotvec(T[:3, :3])])
-
-
-def pose_delta(A: FloatArray, B: FloatArray) -> tuple[float, float]:
-    """Translation (mm) and rotation angle (rad) between two poses."""
-    dist = float(np.linalg.norm(B[:3, 3] - A[:3, 3]))
-    angle = float(np.linalg.norm(matrix_to_rotvec(B[:3, :3] @ A[:3, :3].T)))
-    return dist, angle
-
-
-def interpolate(A: FloatArray, B: FloatArray, s: float) -> FloatArray:
-    """The pose a fraction ``s`` of the way from A to B (linear in position, geodesic in rotation)."""
-    t = A[:3, 3] + s * (B[:3, 3] - A[:3, 3])
-    rv = matrix_to_rotvec(B[:3, :3] @ A[:3, :3].T)
-    return transform(rotvec_to_matrix(s * rv) @ A[:3, :3], t)
-
-
-def is_finite_pose(T: FloatArray) -> bool:
-    return bool(np.all(np.isfinite(T)))
 
 
 # ---- the controller -------------------------------------------------------------------------
@@ -145,42 +33,6 @@ def eye_in_base(T_base_cam: FloatArray, center_cam: FloatArray, normal_cam: Floa
     c = T_base_cam[:3, :3] @ np.asarray(center_cam, dtype=np.float64) + T_base_cam[:3, 3]
     n = T_base_cam[:3, :3] @ np.asarray(normal_cam, dtype=np.float64)
     return EyeInBase(c, n / np.linalg.norm(n))
-
-
-def mirror_normal(center_cam: FloatArray, normal_cam: FloatArray) -> FloatArray:
-    """The other solution of a circle's pose from its image, given one: its normal reflected about the line of
-    sight to the centre (within 0.06 deg of the exact second solution up to 35 deg off the line of sight and 25 mm
-    off axis at 200 mm). Both solutions explain the same ellipse; only other cues tell them apart."""
-    los = np.asarray(center_cam, dtype=np.float64) / np.linalg.norm(center_cam)
-    n = np.asarray(normal_cam, dtype=np.float64)
-    m = 2.0 * float(np.dot(n, los)) * los - n
-    return m / np.linalg.norm(m)
-
-
-def eyeball_in_base(T_base_cam: FloatArray, center_cam: FloatArray, normal_cam: FloatArray,
-                    depth_mm: float) -> FloatArray:
-    """The eyeball centre (``depth_mm`` behind the iris centre along the normal) in the base frame."""
-    c = np.asarray(center_cam, dtype=np.float64) - depth_mm * np.asarray(normal_cam, dtype=np.float64)
-    return T_base_cam[:3, :3] @ c + T_base_cam[:3, 3]
-
-
-#: how fast the ellipse normal's uncertainty falls with the view's obliquity (its sine), and where it has halved
-NORMAL_SIGMA_KNEE = math.sin(math.radians(4.0))
-
-
-def normal_sigma(normal_cam: FloatArray, center_cam: FloatArray, frontal_sigma: float) -> float:
-    """The expected error (rad) of a normal measured from the iris ellipse: largest (``frontal_sigma``) when the
-    iris faces the camera, where the ellipse's shape hardly changes with the tilt, falling as the view gets
-    oblique (about 0.8, 0.5 and 0.1 deg at 0, 3 and 10 deg for an 84 px iris)."""
-    los = np.asarray(center_cam, dtype=np.float64) / np.linalg.norm(center_cam)
-    sin_tilt = float(np.linalg.norm(np.cross(np.asarray(normal_cam, dtype=np.float64), los)))
-    return frontal_sigma * NORMAL_SIGMA_KNEE / (NORMAL_SIGMA_KNEE + sin_tilt)
-
-
-def fuse_directions(a: FloatArray, var_a: float, b: FloatArray, var_b: float) -> FloatArray:
-    """Two unit vectors' inverse-variance weighted mean (small angles), normalized."""
-    m = (np.asarray(a, dtype=np.float64) * var_b + np.asarray(b, dtype=np.float64) * var_a) / (var_a + var_b)
-    return m / np.linalg.norm(m)
 
 
 def camera_target(eye: EyeInBase, T_base_cam: FloatArray, standoff_mm: float) -> FloatArray:
@@ -310,14 +162,3 @@ def axis_tilt(T_base_cam: FloatArray, axis: tuple[float, float, float]) -> float
 
 def in_box(p: FloatArray, lo: tuple[float, float, float], hi: tuple[float, float, float]) -> bool:
     return bool(np.all(p >= np.asarray(lo)) and np.all(p <= np.asarray(hi)))
-
-
-# ---- schema conversion ----------------------------------------------------------------------
-def pose_to_msg(T: FloatArray) -> Pose:
-    q = quat_from_matrix(T[:3, :3])
-    return Pose(Vector3(float(T[0, 3]), float(T[1, 3]), float(T[2, 3])), Quaternion(*q))
-
-
-def pose_from_msg(p: Pose) -> FloatArray:
-    o = p.orientation
-    return transform(matrix_from_quat(o.x, o.y, o.z, o.w), np.array([p.position.x, p.position.y, p.position.z]))

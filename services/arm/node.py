@@ -19,17 +19,17 @@ Rules (see :mod:`services.arm.safety` for their names):
   orientation stays within ``max_camera_tilt_deg`` of ``camera_axis_base`` (targets and commands);
 - the measured TCP must follow the command (``max_follow_error_mm``/``_deg`` for
   ``follow_window_ms``), or the arm stops (``not_following``) and needs a new enable;
-- only tracked, valid, confident eye poses in range make targets; a target whose TCP or camera
+- only tracked, valid, confident eye poses in range make targets (the first after an enable, the reference of the
+  jump limits, at least ``acquire_min_confidence``); a target whose TCP or camera
   would leave the workspace box is rejected; while enabled, a target more than
   ``max_jump_mm``/``max_jump_deg`` from the previous accepted one is rejected (the reference is
   reset only by a new enable, so an operator acknowledges a large move);
 - with no accepted pose for ``stale_ms`` the arm stops; ``ArmState.limit`` then names the last
   rejection reason, or ``stale_pose``;
 - the commanded pose moves towards the smoothed target within the speed/acceleration limits;
-- the eye turns about an eyeball centre that stays put in the base frame while the camera moves; the node tracks
-  it and uses it against wrong picks of the pose's two-fold ambiguity (it takes the mirror solution when that puts
-  the eyeball centre clearly nearer the tracked one: ``ambiguity_flipped``) and for the gaze near frontal views,
-  where the iris centre's direction from the eyeball centre is better than the ellipse's normal.
+- the pose stage is the one gaze estimator; the arm checks each pose against the recently accepted ones: the
+  eye turns about an eyeball centre that stays put in the base frame while the camera moves, so a pose whose
+  implied eyeball centre lies more than ``consistency_mm`` from theirs is held back (``inconsistent_pose``).
 """
 
 from __future__ import annotations
@@ -54,33 +54,17 @@ from services.arm.core import (
     Motion,
     at_rest,
     eye_in_base,
-    eyeball_in_base,
-    fuse_directions,
     gaze_error,
-    interpolate,
-    is_finite_pose,
     limit_step,
-    mirror_normal,
-    normal_sigma,
-    pose_delta,
-    pose_to_msg,
     segment_distance,
     tcp_target,
     trapezoid_time,
 )
+from services.common.transforms import interpolate, is_finite_pose, pose_delta, pose_to_msg
 
 log = logging.getLogger("irisnav.arm")
 
 Outgoing = list[tuple[str, Message]]
-
-
-@dataclass(frozen=True)
-class Eyeball:
-    """An eyeball centre in the base frame (mm), its information (1 / variance, mm^-2) and when it was seen."""
-
-    center: FloatArray
-    info: float
-    ns: int
 
 
 @dataclass(frozen=True)
@@ -115,7 +99,7 @@ class ArmNode:
         self.estop = False
         self._eye: EyeInBase | None = None
         self._eye_ns: int | None = None
-        self._eyeball: Eyeball | None = None  # the tracked eyeball centre
+        self._balls: deque[tuple[int, FloatArray]] = deque()  # accepted poses' eyeball centres (monotonic ns, base)
         self._target: FloatArray | None = None  # last accepted target TCP
         self._goal: FloatArray | None = None  # the smoothed target the arm heads for
         self._acquired = False  # a target was accepted since the last enable
@@ -188,7 +172,7 @@ class ArmNode:
             self._command_refused = f"{cid or '-'}: {reason}"
             self._reject(reason, f"enable{who} (command {cid!r}) refused: {reason}")
             return
-        self.estop, self.enabled, self._acquired, self._eyeball = False, True, False, None
+        self.estop, self.enabled, self._acquired, self._balls = False, True, False, deque()
         self._fault, self._recent, self._eye_stamp = "", deque(), None
         self._applied(cid)
         self.counters["enabled"] += 1
@@ -227,11 +211,21 @@ class ArmNode:
         assert eye.center_mm is not None and eye.normal is not None  # check_eye guarantees both
         T_base_tcp = self._tcp_at(eye.header.stamp_ns)
         T_base_cam = T_base_tcp @ self.T_tcp_cam
-        center = np.array(eye.center_mm)
-        normal, eyeball = self._gaze(eye, T_base_cam, center, np.array(eye.normal), now_ns)
-        eye_b = eye_in_base(T_base_cam, center, normal)
+        ball = safety.implied_eyeball(T_base_cam, eye)
+        window_ns = self.cfg.consistency_window_s * 1e9
+        while self._balls and now_ns - self._balls[0][0] > window_ns:
+            self._balls.popleft()
+        reason = safety.check_consistency(ball, [b for _, b in self._balls], self.cfg)
+        if reason:
+            return self._reject(reason, f"eye pose seq={eye.header.seq} rejected: {reason} (its eyeball centre is "
+                                        f"more than {self.cfg.consistency_mm} mm from the recent poses')")
+        eye_b = eye_in_base(T_base_cam, np.array(eye.center_mm), np.array(eye.normal))
         target = tcp_target(eye_b, T_base_tcp, self.T_tcp_cam, self.cfg.standoff_mm)
         reference = self._target if self.enabled and self._acquired else None
+        if self.enabled and not self._acquired and eye.confidence < self.cfg.acquire_min_confidence:
+            return self._reject(safety.UNSURE_ACQUIRE, f"eye pose seq={eye.header.seq} (confidence "
+                                                       f"{eye.confidence:.2f}) not taken as the first target: below "
+                                                       f"acquire_min_confidence={self.cfg.acquire_min_confidence}")
         window_ns = self.cfg.target_rate_window_s * 1e9
         while self._recent and now_ns - self._recent[0][0] > window_ns:
             self._recent.popleft()
@@ -243,7 +237,7 @@ class ArmNode:
         self._eye_stamp = (eye.header.stamp_ns, eye.header.seq)
         if self.enabled:
             self._recent.append((now_ns, target))
-        self._track_eyeball(eyeball, now_ns)
+        self._balls.append((now_ns, ball))
         self._last_reject = self._last_logged = ""
         if self._goal is None or not self._acquired:
             self._goal = target
@@ -252,61 +246,6 @@ class ArmNode:
         self.counters["published.arm/target"] += 1
         header = Header(eye.header.seq, eye.header.stamp_ns, self.cfg.base_frame, eye.header.trace)
         return [("arm/target", ArmTarget(header=header, tcp=pose_to_msg(target), source_seq=eye.header.seq))]
-
-    def _gaze(self, eye: EyePose, T_base_cam: FloatArray, center: FloatArray, normal: FloatArray,
-              now_ns: int) -> tuple[FloatArray, Eyeball | None]:
-        """The normal (camera frame) to act on, and this pose's eyeball-centre sample if it may update the tracked
-        centre: the pose's normal or its mirror solution, whichever agrees with the tracked eyeball centre, fused
-        with the direction from that centre to the iris centre."""
-        if not self.cfg.eyeball_tracking or eye.eyeball_center_mm is None:
-            return normal, None
-        depth = float(np.linalg.norm(center - np.array(eye.eyeball_center_mm)))
-        if not 1.0 <= depth <= 30.0:  # not an eyeball behind an iris: nothing to go by
-            return normal, None
-        ball = self.eyeball_at(now_ns)
-        own = eyeball_in_base(T_base_cam, center, normal, depth)
-        if ball is not None:
-            mirror = mirror_normal(center, normal)
-            other = eyeball_in_base(T_base_cam, center, mirror, depth)
-            if np.linalg.norm(other - ball.center) + self.cfg.eyeball_margin_mm < np.linalg.norm(own - ball.center):
-                self.counters["ambiguity_flipped"] += 1
-                normal, own = mirror, other
-        sigma_n = normal_sigma(normal, center, math.radians(self.cfg.normal_sigma_deg))
-        sigma_c = self.cfg.iris_center_sigma_mm
-        los = center / np.linalg.norm(center)
-        oblique = float(np.linalg.norm(np.cross(normal, los))) >= math.sin(math.radians(self.cfg.eyeball_min_tilt_deg))
-        sample = Eyeball(own, 1.0 / ((depth * sigma_n) ** 2 + sigma_c**2), now_ns) if oblique else None
-        if ball is None:
-            return normal, sample
-        R, t = T_base_cam[:3, :3], T_base_cam[:3, 3]
-        from_ball = center - R.T @ (ball.center - t)
-        var_from_ball = (1.0 / self._information(ball, now_ns) + sigma_c**2) / depth**2
-        fused = fuse_directions(normal, sigma_n**2, from_ball / np.linalg.norm(from_ball), var_from_ball)
-        return fused, sample
-
-    def _information(self, ball: Eyeball, now_ns: int) -> float:
-        return ball.info * math.exp(-max(0, now_ns - ball.ns) / (self.cfg.eyeball_tau_s * 1e9))
-
-    def eyeball_at(self, now_ns: int) -> Eyeball | None:
-        """The tracked eyeball centre, unless forgotten (no pose for ``eyeball_reset_s``) by ``now_ns``."""
-        if self._eyeball is None or self._eye_ns is None or now_ns - self._eye_ns > self.cfg.eyeball_reset_s * 1e9:
-            return None
-        return self._eyeball
-
-    def _track_eyeball(self, sample: Eyeball | None, now_ns: int) -> None:
-        """Fold an accepted oblique pose's eyeball centre into the tracked one (older information fades with
-        ``eyeball_tau_s``); only oblique views count: there the normal is sharp and its mirror far off."""
-        ball = self.eyeball_at(now_ns)
-        if sample is None:
-            if ball is None:
-                self._eyeball = None
-            return
-        if ball is None:
-            self._eyeball = sample
-            return
-        info = self._information(ball, now_ns)
-        total = info + sample.info
-        self._eyeball = Eyeball((info * ball.center + sample.info * sample.center) / total, total, now_ns)
 
     def _reject(self, reason: str, text: str) -> Outgoing:
         self.counters[f"rejected.{reason}"] += 1

@@ -12,7 +12,11 @@ import numpy as np
 
 from schemas.eye import EyePose
 from services.arm.config import ArmConfig
-from services.arm.core import EyeInBase, FloatArray, axis_tilt, in_box, is_finite_pose, pose_delta
+from services.arm.core import EyeInBase, FloatArray, axis_tilt, in_box
+from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.common.transforms import is_finite_pose, pose_delta
+
+LIMBUS_DEPTH_MM = math.sqrt(EYEBALL_RADIUS_MM**2 - IRIS_RADIUS_MM**2)
 
 NOT_ENABLED = "not_enabled"
 ESTOP = "estop"
@@ -31,6 +35,8 @@ REPLAYED = "replayed"
 TARGET_RATE = "target_rate"
 ORIENTATION = "orientation"
 NOT_FOLLOWING = "not_following"
+INCONSISTENT = "inconsistent_pose"
+UNSURE_ACQUIRE = "unsure_acquire"
 # operator commands refused
 DUPLICATE_COMMAND = "duplicate_command"
 STALE_COMMAND = "stale_command"
@@ -107,3 +113,24 @@ def check_target(target: FloatArray, eye: EyeInBase, previous: FloatArray | None
 
 def is_stale(last_accepted_ns: int | None, now_ns: int, cfg: ArmConfig) -> bool:
     return last_accepted_ns is None or (now_ns - last_accepted_ns) > cfg.stale_ms * 1e6
+
+
+def implied_eyeball(T_base_cam: FloatArray, eye: EyePose) -> FloatArray:
+    """The eyeball centre a pose implies, in the base frame: the iris centre minus the eyeball depth along the
+    normal (the depth from the pose's own eyeball centre when it gives a plausible one, else the eye model's)."""
+    assert eye.center_mm is not None and eye.normal is not None
+    c, n = np.array(eye.center_mm, dtype=np.float64), np.array(eye.normal, dtype=np.float64)
+    depth = LIMBUS_DEPTH_MM
+    if eye.eyeball_center_mm is not None:
+        d = float(np.linalg.norm(c - np.array(eye.eyeball_center_mm, dtype=np.float64)))
+        depth = d if 1.0 <= d <= 30.0 else depth
+    return np.asarray(T_base_cam[:3, :3] @ (c - depth * n) + T_base_cam[:3, 3], dtype=np.float64)
+
+
+def check_consistency(ball: FloatArray, recent: Sequence[FloatArray], cfg: ArmConfig) -> str:
+    """A pose must agree with the recently accepted ones: its implied eyeball centre within ``consistency_mm`` of
+    theirs (the median). Nothing recent to compare with passes."""
+    if not recent:
+        return ""
+    reference = np.median(np.asarray(recent, dtype=np.float64), axis=0)
+    return INCONSISTENT if float(np.linalg.norm(ball - reference)) > cfg.consistency_mm else ""

@@ -15,7 +15,8 @@ from collections.abc import Callable
 import numpy as np
 
 from services.arm.backend import BackendState, MotionRefused
-from services.arm.core import FloatArray, Limits, Motion, at_rest, limit_step, matrix_to_rotvec, pose_delta
+from services.arm.core import FloatArray, Limits, Motion, at_rest, limit_step
+from services.common.transforms import matrix_to_rotvec, pose_delta
 
 # UR5e standard DH (Universal Robots' published values), in mm and rad.
 DH_A = np.array([0.0, -425.0, -392.2, 0.0, 0.0, 0.0])

@@ -38,7 +38,7 @@ from services.arm.backend import (
     disconnected_state,
 )
 from services.arm.config import ArmConfig
-from services.arm.core import FloatArray, pose_from_rotvec, pose_to_rotvec
+from services.common.transforms import FloatArray, pose_from_rotvec, pose_to_rotvec
 
 log = logging.getLogger("irisnav.arm.ur")
 

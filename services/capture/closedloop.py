@@ -16,15 +16,15 @@ from __future__ import annotations
 
 import collections
 import logging
-import math
 
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas import ArmState, CameraCalibration, Pose
-from services.capture.synthetic import calibration_of
+from schemas import ArmState, CameraCalibration
+from services.common.calibration import calibration_of
 from services.common.errors import BadInput
 from services.common.images import Frame
+from services.common.transforms import BadPose, checked_pose_from_msg, invert, transform
 
 try:  # the renderer is part of the irisnav tools package
     from services.sim import SynthError, Truth, render
@@ -36,36 +36,6 @@ log = logging.getLogger("irisnav.capture")
 
 F64 = NDArray[np.float64]
 BASE_X = np.array([1.0, 0.0, 0.0])
-
-
-class BadPose(ValueError):
-    """An arm state's camera pose is missing or not a finite rigid pose."""
-
-
-def pose_matrix(p: Pose) -> F64:
-    """The 4x4 transform of a Pose (mm, unit quaternion x y z w)."""
-    o, t = p.orientation, p.position
-    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
-    n = float(np.linalg.norm(q))
-    if not (np.all(np.isfinite(q)) and abs(n - 1.0) < 1e-3 and all(math.isfinite(v) for v in (t.x, t.y, t.z))):
-        raise BadPose(f"camera pose is not finite with a unit quaternion: {p}")
-    x, y, z, w = q / n
-    T = np.eye(4)
-    T[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ]
-    T[:3, 3] = (t.x, t.y, t.z)
-    return T
-
-
-def invert(T: F64) -> F64:
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
 
 
 def _frame(z: F64, hint: F64, fallback: F64) -> F64:
@@ -87,10 +57,7 @@ def rig_pose(T_base_cam0: F64, T_rig_cam_start: F64, axis: F64 = BASE_X) -> F64:
     z_cam = T_base_cam0[:3, 2] / np.linalg.norm(T_base_cam0[:3, 2])
     z_rig = T_rig_cam_start[:3, 2] / np.linalg.norm(T_rig_cam_start[:3, 2])
     R = _frame(z_cam, axis, T_base_cam0[:3, 0]) @ _frame(z_rig, BASE_X, np.array([0.0, 1.0, 0.0])).T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = T_base_cam0[:3, 3] - R @ T_rig_cam_start[:3, 3]
-    return T
+    return transform(R, T_base_cam0[:3, 3] - R @ T_rig_cam_start[:3, 3])
 
 
 class ArmFollowingSource:
@@ -130,7 +97,7 @@ class ArmFollowingSource:
             self.counters["rejected.no_camera_pose"] += 1
             return
         try:
-            T = pose_matrix(state.camera)
+            T = checked_pose_from_msg(state.camera)
         except BadPose as exc:
             self.counters["rejected.bad_camera_pose"] += 1
             log.warning("ignoring arm state seq=%d: %s", state.header.seq, exc)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from schemas import CameraCalibration, EllipseMsg, EyeTruth, Header
+from services.common.calibration import calibration_of
 from services.common.errors import BadInput
 from services.common.images import Frame
 
@@ -10,12 +11,6 @@ try:  # the renderer is part of the irisnav tools package
     from services.sim import SynthError, Truth, get_scene
 except ImportError as exc:  # pragma: no cover - broken install
     raise ImportError(f"synthetic source needs services.sim: {exc}") from exc
-
-
-def calibration_of(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> CameraCalibration:
-    return CameraCalibration(header=Header(seq=0, stamp_ns=0), width=width, height=height, D=(0.0,) * 5,
-                             K=(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0),
-                             P=(fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0))
 
 
 def truth_message(t: Truth, header: Header) -> EyeTruth:

@@ -1,7 +1,9 @@
-"""Camera calibration files: ROS camera_info YAML and OpenCV FileStorage YAML/JSON (pure parsing)."""
+"""Camera calibration: parsing ROS camera_info YAML and OpenCV FileStorage YAML/JSON, writing ROS camera_info
+YAML, and the pinhole K and P matrices (pure functions)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -13,6 +15,20 @@ from services.common.geometry import Intrinsics
 
 class CalibrationError(ValueError):
     pass
+
+
+#: the rectification matrix of a monocular camera (row-major 3x3)
+IDENTITY_R = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+
+def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> tuple[float, ...]:
+    """The pinhole camera matrix K (row-major 3x3, no skew)."""
+    return (fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0)
+
+
+def projection_matrix(K: Sequence[float]) -> tuple[float, ...]:
+    """A monocular camera's projection matrix P = [K | 0] (row-major 3x4) from its K (row-major 3x3)."""
+    return (K[0], K[1], K[2], 0.0, K[3], K[4], K[5], 0.0, K[6], K[7], K[8], 0.0)
 
 
 def _matrix(node: Any, name: str, n: int) -> list[float]:
@@ -70,8 +86,8 @@ def parse_calibration(text: str) -> CameraCalibration:
         raise CalibrationError(f"image size {w!r} x {h!r} is not a number") from None
     cal = CameraCalibration(
         header=Header(seq=0, stamp_ns=0), width=width, height=height, distortion_model=model,
-        D=tuple(D), K=tuple(K), R=tuple(R) if R else (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0),
-        P=tuple(P) if P else (K[0], K[1], K[2], 0.0, K[3], K[4], K[5], 0.0, K[6], K[7], K[8], 0.0),
+        D=tuple(D), K=tuple(K), R=tuple(R) if R else IDENTITY_R,
+        P=tuple(P) if P else projection_matrix(K),
     )
     try:
         cal.validate()
@@ -80,27 +96,35 @@ def parse_calibration(text: str) -> CameraCalibration:
     return cal
 
 
+def calibration_of(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> CameraCalibration:
+    """The calibration of an undistorted pinhole camera (D all zero, P = [K | 0])."""
+    K = camera_matrix(fx, fy, cx, cy)
+    return CameraCalibration(header=Header(seq=0, stamp_ns=0), width=width, height=height, D=(0.0,) * 5, K=K,
+                             P=projection_matrix(K))
+
+
 def intrinsics_of(cal: CameraCalibration) -> Intrinsics:
     K = cal.K
     return Intrinsics(cal.width, cal.height, K[0], K[4], K[2], K[5], tuple(cal.D) or (0.0,) * 5)
 
 
+def _yaml_matrix(rows: int, cols: int, data: Sequence[float]) -> str:
+    values = ", ".join(repr(float(v)) for v in data)
+    return f"  rows: {rows}\n  cols: {cols}\n  data: [{values}]\n"
+
+
 def ros_camera_info_yaml(intr: Intrinsics, name: str = "irisnav") -> str:
-    """ROS ``camera_calibration``-style YAML for pinhole intrinsics (plumb_bob)."""
-    K = [intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0]
-    D = list(intr.dist) + [0.0] * (5 - len(intr.dist))
-    P = [intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-
-    def mat(rows: int, cols: int, data: list[float]) -> dict[str, Any]:
-        return {"rows": rows, "cols": cols, "data": [float(v) for v in data]}
-
-    doc = {
-        "image_width": intr.width, "image_height": intr.height, "camera_name": name,
-        "camera_matrix": mat(3, 3, K), "distortion_model": "plumb_bob",
-        "distortion_coefficients": mat(1, len(D), D),
-        "rectification_matrix": mat(3, 3, [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]),
-        "projection_matrix": mat(3, 4, P),
-    }
-    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
-
-
+    """Pinhole intrinsics (plumb_bob) as a ROS camera_info YAML, in the layout ROS ``camera_calibration`` writes
+    (one flow list a matrix, floats as Python's ``repr``: the bytes of ``irisnav render``'s SCENE.camera.yaml)."""
+    K = camera_matrix(intr.fx, intr.fy, intr.cx, intr.cy)
+    dist = list(intr.dist) + [0.0] * max(0, 5 - len(intr.dist))
+    return (
+        f"image_width: {intr.width}\n"
+        f"image_height: {intr.height}\n"
+        f"camera_name: {name}\n"
+        "camera_matrix:\n" + _yaml_matrix(3, 3, K)
+        + "distortion_model: plumb_bob\n"
+        "distortion_coefficients:\n" + _yaml_matrix(1, len(dist), dist)
+        + "rectification_matrix:\n" + _yaml_matrix(3, 3, IDENTITY_R)
+        + "projection_matrix:\n" + _yaml_matrix(3, 4, projection_matrix(K))
+    )

@@ -1,6 +1,6 @@
 """Shared image geometry: the one place where ellipse conventions are fixed.
 
-Conventions (design.md §4):
+Conventions (docs/ARCHITECTURE.md §7):
 - image coordinates: pixels, x right, y down, origin at the top-left pixel's centre
   (OpenCV convention);
 - an ellipse is ``(cx, cy, a, b, angle_deg)`` with semi-axes ``a >= b > 0`` in pixels and

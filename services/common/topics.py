@@ -1,4 +1,4 @@
-"""Key names: the one module that builds Zenoh keys (design.md §2).
+"""Key names: the one module that builds Zenoh keys (docs/ARCHITECTURE.md §3).
 
 ``irisnav/<cell>/<camera>/{image,camera_info,regions,iris,eye,truth}`` (truth: synthetic source only),
 ``irisnav/<cell>/arm/{target,state,enable}``, ``irisnav/<cell>/alive/<service>`` and

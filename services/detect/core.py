@@ -1,6 +1,6 @@
 """YOLO detection with onnxruntime + numpy: letterbox, layout detection, decoding, NMS, eye crop.
 
-Three output layouts are read (design.md §3):
+Three output layouts are read:
 
 - ``yolov8``: ``[1, 4+nc, N]`` -- cx, cy, w, h in input pixels, then nc class scores (Ultralytics
   YOLOv8/YOLO11 detect, and the shipped model);
@@ -288,7 +288,7 @@ class Detector:
 
     def __init__(self, path: str | Path, *, conf: float = 0.15, iou: float = 0.5, intra_op_threads: int = 1,
                  max_det: int = 100, default_imgsz: int = 640) -> None:
-        import onnxruntime as ort  # imported here: importing it writes telemetry files (design.md §6)
+        import onnxruntime as ort  # imported here: importing it writes telemetry files (docs/ARCHITECTURE.md §11)
 
         self.path = Path(path)
         if not self.path.is_file():

@@ -6,12 +6,11 @@ import collections
 import logging
 from typing import Protocol
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from schemas import Box, CameraCalibration, CompressedImage, Crop, Message, RawImage, Regions
-from services.common.images import compressed_is_mono, compressed_size
+from services.common.images import BadFrame, image_to_bgr, is_mono
 from services.detect.config import DetectConfig
 from services.detect.core import Detection, Detector, choose_eye, eye_region_crop, shifted, zoom_window
 
@@ -28,64 +27,11 @@ class FrameDetector(Protocol):
     def detect(self, bgr: NDArray[np.uint8]) -> list[Detection]: ...
 
 
-class BadFrame(ValueError):
-    """A frame that cannot be used; ``reason`` is the counter suffix."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
-
-
 def open_detector(config: DetectConfig) -> Detector:
     """The onnxruntime detector the config names (ModelError, a ValueError, if it cannot be used)."""
     return Detector(config.model_path(), conf=config.conf_threshold, iou=config.iou_threshold,
                     intra_op_threads=config.intra_op_threads, max_det=config.max_detections,
                     default_imgsz=config.default_imgsz)
-
-
-def raw_to_bgr(msg: RawImage) -> NDArray[np.uint8]:
-    """A RawImage as an H x W x 3 BGR array (mono8 is expanded); BadFrame if its bytes do not fit its size."""
-    channels = 3 if msg.encoding == "bgr8" else 1
-    if msg.width <= 0 or msg.height <= 0 or msg.step < msg.width * channels:
-        raise BadFrame("bad_size", f"frame seq {msg.header.seq}: size {msg.width}x{msg.height} step {msg.step} "
-                                   f"is not a valid {msg.encoding} image")
-    if len(msg.data) != msg.step * msg.height:
-        raise BadFrame("bad_size", f"frame seq {msg.header.seq}: {len(msg.data)} bytes, expected step*height = "
-                                   f"{msg.step}*{msg.height} = {msg.step * msg.height}")
-    rows = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)
-    img = rows[:, : msg.width * channels].reshape(msg.height, msg.width, channels)
-    return np.asarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), dtype=np.uint8) if channels == 1 else img
-
-
-#: without camera_info, the most pixels a compressed frame may claim (4096 x 4096; decoded that is 48 MiB)
-MAX_PIXELS_UNKNOWN = 4096 * 4096
-
-
-def compressed_to_bgr(msg: CompressedImage, expected: tuple[int, int] | None = None) -> NDArray[np.uint8]:
-    """Decode a JPEG/PNG frame, after reading its size from its header: a frame whose size is not
-    ``expected`` (camera_info's), or too large without one, is refused before it is decoded."""
-    size = compressed_size(msg.data, msg.format)
-    if size is None:
-        raise BadFrame("bad_image", f"frame seq {msg.header.seq}: {msg.format} data ({len(msg.data)} bytes) "
-                                    f"does not decode (its header gives no size)")
-    if expected is not None and size != expected:
-        raise BadFrame("size_mismatch", f"frame seq {msg.header.seq} is {size[0]}x{size[1]} (its header) but "
-                                        f"camera_info says {expected[0]}x{expected[1]}")
-    if min(size) < 1 or (expected is None and size[0] * size[1] > MAX_PIXELS_UNKNOWN):
-        raise BadFrame("bad_size", f"frame seq {msg.header.seq}: {size[0]}x{size[1]} is not a frame this stage "
-                                   f"decodes without camera_info")
-    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR) if msg.data else None
-    if img is None:
-        raise BadFrame("bad_image", f"frame seq {msg.header.seq}: {msg.format} data ({len(msg.data)} bytes) "
-                                    f"does not decode")
-    return np.asarray(img, dtype=np.uint8)
-
-
-def is_mono(msg: RawImage | CompressedImage) -> bool:
-    """A mono8 raw frame, or a grayscale compressed one (read from its header)."""
-    if isinstance(msg, RawImage):
-        return msg.encoding == "mono8"
-    return compressed_is_mono(msg.data, msg.format)
 
 
 def to_box(d: Detection, names: dict[int, str]) -> Box:
@@ -121,7 +67,7 @@ class DetectNode:
 
     def _frame(self, msg: RawImage | CompressedImage) -> Outputs:
         try:
-            img = raw_to_bgr(msg) if isinstance(msg, RawImage) else compressed_to_bgr(msg, self.expected_size)
+            img = image_to_bgr(msg, self.expected_size)
             self._check_size(msg, img)
         except BadFrame as exc:
             return self._reject(exc.reason, str(exc))

@@ -1,5 +1,6 @@
 """pose: the iris ellipse -> 3D iris centre and gaze normal (exact perspective circle pose, or the
-paper's formulas), the two-fold ambiguity resolved by the sclera centre. ``python -m services.pose``"""
+paper's formulas), the two-fold ambiguity resolved by the sclera centre and the eyeball centre (tracked in the
+robot base from the arm's reported camera pose, ``arm/state``, when there is one). ``python -m services.pose``"""
 
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
 def body(args: argparse.Namespace) -> int:
     flags = {k: getattr(args, k) for k in ("method", "iris_radius_mm", "eyeball_radius_mm")}
     cfg = stage_settings(PoseConfig, args, "pose", flags)
-    return run_stage("pose", args, PoseNode(cfg), [("camera_info", "queue"), ("iris", "latest")])
+    return run_stage("pose", args, PoseNode(cfg), [("camera_info", "queue"), ("arm/state", "queue"),
+                                                        ("iris", "latest")])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -8,7 +8,8 @@ from typing import Literal
 
 import msgspec
 
-from services.pose.core import AmbiguityParams, FilterParams
+from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.pose.core import AmbiguityParams, EyeballParams, FilterParams
 
 
 class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -29,6 +30,21 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       most ``1 / (2 pi filter_min_cutoff_hz)`` s (31.8 ms for 5 Hz: under one frame at 30 Hz).
     - ``consistency_mm`` / ``consistency_deg``: the frame-to-frame change (raw measurement against the
       previous estimate) that lowers the temporal part of the confidence to ``exp(-1/2)``.
+    - ``camera_pose_max_gap_ms``: the camera's pose in the robot base at a frame's time comes from ``arm/state``
+      (interpolated between reports at most this far apart, or the nearest this near); the eyeball centre is
+      tracked in the base frame, where it stays put while the arm moves the camera (in the camera's own frame
+      when no arm reports: a fixed camera). A change between the two frames restarts the history.
+    - ``eyeball_update_apart_mm`` / ``eyeball_process_mm2_s``: the tracked eyeball centre learns from sure choices
+      in oblique views (the two candidates' centres at least ``eyeball_update_apart_mm`` apart; not frontal ones,
+      where it decides the pick itself); its variance grows by ``eyeball_process_mm2_s`` per second unobserved.
+    - ``gaze_fusion`` / ``ellipse_axis_sigma_px`` / ``iris_center_sigma_mm`` / ``gaze_gate_sigmas`` /
+      ``gaze_gate_floor_deg``: the reported normal fuses the ellipse's normal (its expected error follows from how
+      well the fit knows the ellipse's axes: from its residual and inlier count, at least
+      ``ellipse_axis_floor_px``, or ``ellipse_axis_sigma_px`` when it does not say; largest head-on, see
+      ``core.normal_sigma``) with the direction from the tracked eyeball centre to the iris centre (error from
+      the centre's variance and ``iris_center_sigma_mm``), when they agree within ``gaze_gate_sigmas`` combined
+      sigmas plus ``gaze_gate_floor_deg`` (see ``core.fuse_gaze``); the pose reports the result's expected
+      error as ``gaze_sigma_deg``; a disagreement halves the confidence.
     - ``undistort``: map the ellipse and sclera centre through the calibration's distortion first
       (turn off if the fit stage already publishes undistorted pixels).
     - ``min_minor_px`` / ``max_tilt_deg`` / ``max_outside_px``: input sanity limits: smallest usable
@@ -37,8 +53,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """
 
     method: Literal["exact", "paper"] = "exact"
-    iris_radius_mm: float = 5.9
-    eyeball_radius_mm: float = 12.0
+    iris_radius_mm: float = IRIS_RADIUS_MM
+    eyeball_radius_mm: float = EYEBALL_RADIUS_MM
     frontal_deg: float = 5.0
     min_separation_px: float = 4.0
     continuity_timeout_s: float = 0.5
@@ -54,6 +70,15 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     filter_reset_jump_mm: float = 5.0
     filter_reset_jump_deg: float = 20.0
     consistency_mm: float = 2.0
+    camera_pose_max_gap_ms: float = 100.0
+    eyeball_update_apart_mm: float = 2.0
+    eyeball_process_mm2_s: float = 0.005
+    gaze_fusion: bool = True
+    ellipse_axis_sigma_px: float = 0.2
+    ellipse_axis_floor_px: float = 0.05
+    iris_center_sigma_mm: float = 0.05
+    gaze_gate_sigmas: float = 4.0
+    gaze_gate_floor_deg: float = 1.0
     consistency_deg: float = 5.0
     undistort: bool = True
     min_minor_px: float = 2.0
@@ -67,11 +92,14 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         positive = (
             "iris_radius_mm", "frontal_deg", "continuity_timeout_s", "filter_min_cutoff_hz",
             "filter_d_cutoff_hz", "filter_reset_gap_s", "filter_reset_jump_mm", "filter_reset_jump_deg",
-            "consistency_mm", "consistency_deg", "min_minor_px",
+            "consistency_mm", "consistency_deg", "min_minor_px", "camera_pose_max_gap_ms", "ellipse_axis_sigma_px",
+            "ellipse_axis_floor_px",
+            "iris_center_sigma_mm", "gaze_gate_sigmas",
         )
         for name in positive:
             _check(name, getattr(self, name), lambda v: v > 0, "must be positive")
-        for name in ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px"):
+        for name in ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",
+                     "eyeball_update_apart_mm", "eyeball_process_mm2_s", "gaze_gate_floor_deg"):
             _check(name, getattr(self, name), lambda v: v >= 0, "must be >= 0")
         _check("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
                f"must exceed iris_radius_mm={self.iris_radius_mm}")
@@ -86,6 +114,15 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             frontal_deg=self.frontal_deg, min_separation_px=self.min_separation_px,
             sclera_sigma_frac=self.sclera_sigma_frac, evidence_clip=self.ambiguity_evidence_clip,
             memory=self.ambiguity_memory, timeout_s=self.continuity_timeout_s,
+            eyeball_update_apart_mm=self.eyeball_update_apart_mm, ball=self.eyeball_params(),
+        )
+
+    def eyeball_params(self) -> EyeballParams:
+        return EyeballParams(
+            process_mm2_s=self.eyeball_process_mm2_s, axis_sigma_px=self.ellipse_axis_sigma_px,
+            axis_floor_px=self.ellipse_axis_floor_px,
+            center_sigma_mm=self.iris_center_sigma_mm, gate_sigmas=self.gaze_gate_sigmas,
+            gate_floor_deg=self.gaze_gate_floor_deg,
         )
 
     def filter_params(self) -> FilterParams:

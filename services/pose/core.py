@@ -1,6 +1,6 @@
 """Eye pose from the iris ellipse: pure geometry, no I/O.
 
-Frames and conventions (design.md §4): camera frame is OpenCV's (x right, y down, z forward),
+Frames and conventions (docs/ARCHITECTURE.md §7): camera frame is OpenCV's (x right, y down, z forward),
 positions in mm; a circle's ``normal`` points towards the camera side (out of the eye through
 the pupil), so an iris facing the camera has ``normal ≈ (0, 0, -1)`` and ``normal · center < 0``.
 
@@ -22,14 +22,16 @@ Two pose methods:
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import cv2
 import numpy as np
 
+from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
 from services.common.geometry import (
     Ellipse,
     FloatArray,
@@ -38,6 +40,7 @@ from services.common.geometry import (
     ellipse_points,
     ellipse_to_conic,
 )
+from services.common.transforms import interpolate
 
 Rule = Literal["sclera", "continuity", "none"]
 
@@ -201,6 +204,167 @@ def _rodrigues(v: FloatArray, axis: FloatArray, angle: float) -> FloatArray:
     return v * c + np.cross(axis, v) * s + axis * float(axis @ v) * (1.0 - c)
 
 
+# --------------------------------------------------------------------------- eyeball centre and gaze fusion
+
+
+def mirror_normal(center_cam: FloatArray, normal_cam: FloatArray) -> FloatArray:
+    """The other solution of a circle's pose from its image, given one: its normal reflected about the line of
+    sight to the centre (within 0.06 deg of the exact second solution up to 35 deg off the line of sight and 25 mm
+    off axis at 200 mm). Both solutions explain the same ellipse; only other cues tell them apart."""
+    los = np.asarray(center_cam, dtype=np.float64) / np.linalg.norm(center_cam)
+    n = np.asarray(normal_cam, dtype=np.float64)
+    m = 2.0 * float(np.dot(n, los)) * los - n
+    return np.asarray(m / np.linalg.norm(m), dtype=np.float64)
+
+
+def view_tilt_sin(normal_cam: FloatArray, center_cam: FloatArray) -> float:
+    """The sine of the angle between the normal and the line of sight to the centre (0: the iris faces the
+    camera head-on, where the ellipse is a circle and both solutions meet)."""
+    los = np.asarray(center_cam, dtype=np.float64) / np.linalg.norm(center_cam)
+    return float(np.linalg.norm(np.cross(np.asarray(normal_cam, dtype=np.float64), los)))
+
+
+def normal_sigma(normal_cam: FloatArray, center_cam: FloatArray, a_px: float, axis_sigma_px: float) -> float:
+    """The expected error (rad) of a normal measured from an iris ellipse of semi-major axis ``a_px`` whose axes
+    are known to ``axis_sigma_px``: the tilt comes from ``b / a = cos(tilt)``, known to ``s = sqrt(2) sigma / a``,
+    so its error is ``s / sin(tilt)``, at most ``sqrt(2 s)`` head-on, where the ellipse hardly changes with the
+    tilt (a 40 px iris known to 0.2 px: 6.9 deg head-on, 2.4 deg at 10 deg, 0.8 deg at 30 deg)."""
+    s = math.sqrt(2.0) * axis_sigma_px / max(a_px, 1.0)
+    return min(math.sqrt(2.0 * s), s / max(view_tilt_sin(normal_cam, center_cam), 1e-9))
+
+
+def fuse_directions(a: FloatArray, var_a: float, b: FloatArray, var_b: float) -> FloatArray:
+    """Two unit vectors' inverse-variance weighted mean (small angles), normalized."""
+    m = (np.asarray(a, dtype=np.float64) * var_b + np.asarray(b, dtype=np.float64) * var_a) / (var_a + var_b)
+    return np.asarray(m / np.linalg.norm(m), dtype=np.float64)
+
+
+def to_world(T_world_cam: FloatArray, p_cam: FloatArray) -> FloatArray:
+    """A point from the camera frame to the world frame."""
+    return np.asarray(T_world_cam[:3, :3] @ p_cam + T_world_cam[:3, 3], dtype=np.float64)
+
+
+def to_camera(T_world_cam: FloatArray, p_world: FloatArray) -> FloatArray:
+    """A point from the world frame to the camera frame."""
+    return np.asarray(T_world_cam[:3, :3].T @ (p_world - T_world_cam[:3, 3]), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class EyeballParams:
+    """The tracked eyeball centre (see :func:`update_eyeball`) and the gaze fusion (:func:`fuse_gaze`).
+
+    ``process_mm2_s``: how fast the centre's variance grows while unobserved (the
+    head may move; mm^2/s);
+    ``axis_sigma_px`` / ``axis_floor_px``: how well a fit that does not report its residual knows the ellipse's
+    semi-axes, and the least error granted to one that does (px; the normal's error follows from it, see
+    :func:`normal_sigma` and :func:`axis_sigma_px`);
+    ``center_sigma_mm``: the iris centre's error across the line of sight; ``gate_sigmas``: the normal and the
+    direction from the tracked centre are fused only when they agree within this many combined sigmas (plus
+    ``gate_floor_deg``), else the normal alone is used and the confidence says so."""
+
+    process_mm2_s: float = 0.005
+    axis_sigma_px: float = 0.2
+    axis_floor_px: float = 0.05
+    center_sigma_mm: float = 0.05
+    gate_sigmas: float = 4.0
+    gate_floor_deg: float = 1.0
+
+
+@dataclass(frozen=True)
+class Eyeball:
+    """An eyeball centre in the world frame (mm), its variance (mm^2) and when it was last updated (s)."""
+
+    center: FloatArray
+    var: float
+    t_s: float
+
+    def at(self, t_s: float, p: EyeballParams) -> Eyeball:
+        """The centre as expected at ``t_s``: where it was, its variance grown by the process noise."""
+        return Eyeball(self.center, self.var + p.process_mm2_s * max(0.0, t_s - self.t_s), t_s)
+
+
+def update_eyeball(ball: Eyeball | None, sample: Eyeball | None, t_s: float, p: EyeballParams) -> Eyeball | None:
+    """Fold a sample into the tracked centre (a Kalman update of a point that stays put, up to process noise)."""
+    if sample is None:
+        return ball
+    if ball is None:
+        return sample
+    prior = ball.at(t_s, p)
+    gain = prior.var / (prior.var + sample.var)
+    return Eyeball(prior.center + gain * (sample.center - prior.center), (1.0 - gain) * prior.var, t_s)
+
+
+@dataclass(frozen=True)
+class Gaze:
+    """The gaze normal to report (camera frame), its expected error (rad), whether the tracked eyeball centre
+    took part (``fused``) or disagreed with the ellipse's normal (``disagree``), and the ellipse normal's own
+    expected error (``ellipse_sigma_rad``)."""
+
+    normal: FloatArray
+    sigma_rad: float
+    fused: bool
+    disagree: bool
+    ellipse_sigma_rad: float
+
+
+def axis_sigma_px(residual_px: float, inliers: int, default_px: float, floor_px: float) -> float:
+    """How well a fit knows its ellipse's semi-axes (px): ``2 residual / sqrt(inliers)`` from the fit's own edge
+    residual and inlier count, at least ``floor_px`` (blur, a limbus that is not a perfect circle); ``default_px``
+    when the fit does not say (no inliers or no residual reported)."""
+    if inliers < 5 or not (math.isfinite(residual_px) and residual_px > 0):
+        return default_px
+    return max(floor_px, 2.0 * residual_px / math.sqrt(inliers))
+
+
+def fuse_gaze(center_cam: FloatArray, normal_cam: FloatArray, a_px: float, ball: Eyeball | None,
+              T_world_cam: FloatArray, depth_mm: float, p: EyeballParams, axis_px: float | None = None) -> Gaze:
+    """The ellipse's normal fused with the direction from the tracked eyeball centre to the iris centre, by their
+    expected errors: near frontal views, where the ellipse hardly tells its tilt, the eyeball centre's direction
+    leads; from oblique views the normal does. Without a tracked centre, or when the two disagree beyond the gate,
+    the normal alone. ``axis_px``: the fit's axis error (default ``p.axis_sigma_px``)."""
+    sigma_n = normal_sigma(normal_cam, center_cam, a_px, p.axis_sigma_px if axis_px is None else axis_px)
+    if ball is None:
+        return Gaze(normal_cam, sigma_n, False, False, sigma_n)
+    from_ball = center_cam - to_camera(T_world_cam, ball.center)
+    dist = float(np.linalg.norm(from_ball))
+    if not dist > 0.5 * depth_mm:
+        return Gaze(normal_cam, sigma_n, False, True, sigma_n)
+    direction = from_ball / dist
+    var_dir = (ball.var + p.center_sigma_mm**2) / dist**2
+    combined = math.sqrt(sigma_n**2 + var_dir)
+    angle = math.radians(angle_between_deg(normal_cam, direction))
+    if angle > p.gate_sigmas * combined + math.radians(p.gate_floor_deg):
+        return Gaze(normal_cam, sigma_n, False, True, sigma_n)
+    fused = fuse_directions(normal_cam, sigma_n**2, direction, var_dir)
+    return Gaze(fused, math.sqrt(sigma_n**2 * var_dir / (sigma_n**2 + var_dir)), True, False, sigma_n)
+
+
+def gaze_confidence(gaze: Gaze) -> float:
+    """The gaze's share of the confidence (how likely the pose is right): halved when the ellipse's normal and the
+    tracked eyeball centre disagree (one of them is wrong: a mis-fit or a moved head). How precise the gaze is
+    is reported apart (``Gaze.sigma_rad``)."""
+    return 0.5 if gaze.disagree else 1.0
+
+
+def camera_pose_at(history: Sequence[tuple[int, FloatArray]], stamp_ns: int, max_gap_ns: int) -> FloatArray | None:
+    """The camera's pose (world frame) at ``stamp_ns`` from a stamp-ordered history of reported poses: interpolated
+    between the two reports around it when they are at most ``max_gap_ns`` apart, else the nearest report within
+    ``max_gap_ns``; None when no report is that near (the camera's pose at that time is unknown)."""
+    if not history:
+        return None
+    stamps = [s for s, _ in history]
+    i = bisect.bisect_left(stamps, stamp_ns)
+    if i < len(stamps) and stamps[i] == stamp_ns:
+        return history[i][1]
+    if 0 < i < len(stamps) and stamps[i] - stamps[i - 1] <= max_gap_ns:
+        s = (stamp_ns - stamps[i - 1]) / (stamps[i] - stamps[i - 1])
+        return interpolate(history[i - 1][1], history[i][1], s)
+    near = [j for j in (i - 1, i) if 0 <= j < len(stamps) and abs(stamps[j] - stamp_ns) <= max_gap_ns]
+    if not near:
+        return None
+    return history[min(near, key=lambda j: abs(stamps[j] - stamp_ns))][1]
+
+
 # --------------------------------------------------------------------------- ambiguity
 
 
@@ -238,8 +402,8 @@ def choose_solution(
     K: FloatArray,
     previous_normal: FloatArray | None,
     *,
-    eyeball_radius_mm: float = 12.0,
-    iris_radius_mm: float = 5.9,
+    eyeball_radius_mm: float = EYEBALL_RADIUS_MM,
+    iris_radius_mm: float = IRIS_RADIUS_MM,
     frontal_deg: float = 5.0,
     min_separation_px: float = 4.0,
 ) -> Choice:
@@ -293,18 +457,19 @@ class AmbiguityParams:
     a wrong sclera box cannot flip a long-held choice); ``memory``: the log-odds kept per frame that brings new
     sclera evidence (so consistent evidence overturns a wrong start within a few frames); ``max_log_odds``:
     the most certainty kept; ``timeout_s``: the history is forgotten after this long without a pose.
-    ``eyeball_sigma_mm`` / ``eyeball_evidence_clip``: the eyeball centre stays put (or moves smoothly with the
-    camera) while the eye turns; the candidate whose implied eyeball centre is nearer the tracked one (an
-    alpha-beta filter, gains ``eyeball_alpha`` / ``eyeball_beta``, of the chosen centres, updated only while
-    the choice is surer than ``eyeball_update_log_odds`` and the two candidates' centres are more than two
-    ``eyeball_sigma_mm`` apart, dead-reckoned otherwise, so that an unsure stretch -- a frontal crossing --
-    cannot drag it after the wrong track) gains up to this much log-odds per
-    frame. It decides near frontal views, where a sclera box off by a few pixels points to the
-    wrong candidate, and is clipped below ``evidence_clip`` so that a consistent sclera centre still corrects a
-    wrong start."""
+    ``eyeball_sigma_mm`` / ``eyeball_evidence_clip``: the eyeball centre stays put in the world frame while the
+    eye turns (and the camera moves: the world is the robot's base when the camera's pose is known, else the
+    camera's own frame); the candidate whose implied eyeball centre is nearer the tracked one (see
+    :class:`Eyeball`, updated only while the choice is surer than ``eyeball_update_log_odds`` and the two
+    candidates' centres are more than ``eyeball_update_apart_mm`` apart, so that an unsure stretch -- a frontal
+    crossing -- cannot drag it after the wrong track) gains up to this much log-odds
+    per frame (``eyeball_sigma_mm`` the spread of a candidate's centre about the tracked one). It decides near
+    frontal views, where a sclera box
+    off by a few pixels points to the wrong candidate, and is clipped below ``evidence_clip`` so that a
+    consistent sclera centre still corrects a wrong start. ``ball``: the tracked centre's noise model."""
 
-    eyeball_radius_mm: float = 12.0
-    iris_radius_mm: float = 5.9
+    eyeball_radius_mm: float = EYEBALL_RADIUS_MM
+    iris_radius_mm: float = IRIS_RADIUS_MM
     frontal_deg: float = 5.0
     min_separation_px: float = 4.0
     sclera_sigma_frac: float = 0.25
@@ -314,15 +479,20 @@ class AmbiguityParams:
     timeout_s: float = 0.5
     eyeball_sigma_mm: float = 1.5
     eyeball_evidence_clip: float = 1.0
-    eyeball_alpha: float = 0.2
-    eyeball_beta: float = 0.02
-    eyeball_update_log_odds: float = 3.0
+    eyeball_update_log_odds: float = 2.0
+    eyeball_update_apart_mm: float = 2.0
+    ball: EyeballParams = field(default_factory=lambda: EyeballParams())
+
+    @property
+    def depth_mm(self) -> float:
+        """How far the eyeball centre lies behind the iris centre."""
+        return math.sqrt(self.eyeball_radius_mm**2 - self.iris_radius_mm**2)
 
 
 @dataclass(frozen=True)
 class AmbiguityState:
-    """The two solution tracks, followed by their implied eyeball centres (mm), the log-odds that the
-    first (``eyeballs[0]``) is the true one, and which one was taken, at time ``t_s``."""
+    """The two solution tracks, followed by their implied eyeball centres (mm, world frame), the log-odds that
+    the first (``eyeballs[0]``) is the true one, and which one was taken, at time ``t_s``."""
 
     t_s: float
     eyeballs: tuple[FloatArray, FloatArray]
@@ -331,16 +501,18 @@ class AmbiguityState:
     rates: tuple[FloatArray, FloatArray]
     """how fast each track's eyeball centre moves (mm/s): through a frontal view the two tracks meet, and the
     mirror solution's keeps moving while the true one's stays put"""
-    eyeball: FloatArray | None
-    """the tracked eyeball centre (mm) and its velocity (mm/s); None until a choice is sure"""
-    eyeball_velocity: FloatArray
+    eyeball: Eyeball | None
+    """the tracked eyeball centre (world frame); None until a choice is sure"""
 
 
 def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera_center_px: tuple[float, float] | None,
-                    K: FloatArray, a_px: float, t_s: float, p: AmbiguityParams) -> tuple[Choice, AmbiguityState]:
+                    K: FloatArray, a_px: float, t_s: float, p: AmbiguityParams,
+                    T_world_cam: FloatArray | None = None, axis_px: float | None = None
+                    ) -> tuple[Choice, AmbiguityState]:
     """Resolve the two-fold ambiguity over time: a sequential test between the two solution tracks.
 
-    Each frame's candidates are matched to the two tracks by their implied eyeball centres, each predicted at
+    Each frame's candidates are matched to the two tracks by their implied eyeball centres (in the world frame,
+    ``T_world_cam`` the camera's pose in it at the frame's time; default: the camera's frame), each predicted at
     its track's rate: the two tracks meet in a frontal view, after which the true eyeball centre stays put and
     the mirror solution's keeps moving. Where the matching is unclear (the centres within about two
     ``eyeball_sigma_mm``) the carried log-odds fade in proportion, and the tracked eyeball centre decides.
@@ -349,22 +521,27 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     a_px``, weighted by ``min(1, (spread / 2 sigma)^2)`` (the spread between the two projected eyeball centres:
     near frontal views a biased box would otherwise add up to a flip) and clipped to ``evidence_clip``; it is
     used only where it can tell the candidates apart (as in :func:`choose_solution`). The tracked eyeball
-    centre adds the same kind of evidence in mm (``eyeball_sigma_mm``, clipped to ``eyeball_evidence_clip``).
-    With no history the first frame decides as :func:`choose_solution` does without a previous normal.
+    centre adds the same kind of evidence in mm (``eyeball_sigma_mm`` and the centre's own variance, clipped to
+    ``eyeball_evidence_clip``). With no history the first frame decides as :func:`choose_solution` does without
+    a previous normal.
 
     ``Choice.rule`` is "sclera" when this frame's sclera agrees with the decision and outweighs the eyeball
     centre's evidence, "continuity" when the track's history carries it, "none" when nothing decides
     (candidate 0; with history but no evidence yet, the track taken before); ``margin = tanh(|log-odds| / 2)``
     (the posterior's 2p - 1).
     """
-    eyeballs = tuple(implied_eyeball_center(c.center, c.normal, p.eyeball_radius_mm, p.iris_radius_mm)
-                     for c in candidates)
+    T = np.eye(4) if T_world_cam is None else T_world_cam
+    cam_eyeballs = tuple(implied_eyeball_center(c.center, c.normal, p.eyeball_radius_mm, p.iris_radius_mm)
+                         for c in candidates)
+    eyeballs = tuple(to_world(T, e) for e in cam_eyeballs)
     separation = angle_between_deg(candidates[0].normal, candidates[1].normal)
     prior, followed = 0.0, None  # followed: the candidate on the track taken last time
-    predicted: FloatArray | None = None
+    ball: Eyeball | None = None
     rates = (np.zeros(3), np.zeros(3))
     dt = 0.0 if state is None else t_s - state.t_s
-    if state is not None and 0.0 < dt <= p.timeout_s:
+    # a frame stamped like the last one (a camera that repeats its exposure time) or a little before it (out of
+    # order) continues the history: only a gap longer than ``timeout_s`` forgets it
+    if state is not None and -p.timeout_s <= dt <= p.timeout_s:
         a, b = (e + r * dt for e, r in zip(state.eyeballs, state.rates, strict=True))  # constant-rate prediction
         same = float(np.linalg.norm(eyeballs[0] - a) + np.linalg.norm(eyeballs[1] - b))
         swap = float(np.linalg.norm(eyeballs[0] - b) + np.linalg.norm(eyeballs[1] - a))
@@ -374,18 +551,21 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         trust = min(1.0, abs(same - swap) / (2.0 * p.eyeball_sigma_mm))
         prior = trust * (state.log_odds if order[0] == 0 else -state.log_odds)
         followed = order.index(state.chosen)
-        r0, r1 = (0.5 * state.rates[k] + 0.5 * (e - state.eyeballs[k]) / dt
-                  for e, k in zip(eyeballs, order, strict=True))
-        rates = (r0, r1)
+        if dt > 1e-4:
+            r0, r1 = (0.5 * state.rates[k] + 0.5 * (e - state.eyeballs[k]) / dt
+                      for e, k in zip(eyeballs, order, strict=True))
+            rates = (r0, r1)
+        else:
+            rates = (state.rates[order[0]], state.rates[order[1]])
         if state.eyeball is not None:
-            predicted = state.eyeball + state.eyeball_velocity * dt
+            ball = state.eyeball.at(t_s, p.ball)
     still = 0.0  # evidence from the eyeball centre staying where it was
-    if predicted is not None:
-        e0, e1 = (float(np.sum((e - predicted) ** 2)) for e in eyeballs)
-        still = float(np.clip((e1 - e0) / (2.0 * p.eyeball_sigma_mm**2), -p.eyeball_evidence_clip,
+    if ball is not None:
+        e0, e1 = (float(np.sum((e - ball.center) ** 2)) for e in eyeballs)
+        still = float(np.clip((e1 - e0) / (2.0 * (p.eyeball_sigma_mm**2 + ball.var)), -p.eyeball_evidence_clip,
                               p.eyeball_evidence_clip))
     evidence = 0.0
-    seen = _sclera_distances(eyeballs, separation, sclera_center_px, K, p.frontal_deg, p.min_separation_px)
+    seen = _sclera_distances(cam_eyeballs, separation, sclera_center_px, K, p.frontal_deg, p.min_separation_px)
     if seen is not None:
         d0, d1, spread = seen
         sigma = max(p.sclera_sigma_frac * a_px, 1.0)
@@ -405,19 +585,24 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     else:
         rule = "none"
     choice = Choice(candidates[index], index, rule, math.tanh(abs(log_odds) / 2.0), separation)
-    chosen = eyeballs[index]
-    apart = float(np.linalg.norm(eyeballs[0] - eyeballs[1])) >= 2.0 * p.eyeball_sigma_mm
-    sure = abs(log_odds) >= p.eyeball_update_log_odds and apart
-    if predicted is None:  # no reference yet, or the history expired: a sure choice starts one
-        eyeball, velocity = (chosen if sure else None), np.zeros(3)
-    else:
-        assert state is not None
-        eyeball, velocity = predicted, state.eyeball_velocity  # dead-reckoned while unsure
-        if sure:
-            residual = chosen - predicted
-            eyeball = predicted + p.eyeball_alpha * residual
-            velocity = state.eyeball_velocity + (p.eyeball_beta / dt) * residual
-    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, rates, eyeball, velocity)
+    axis = p.ball.axis_sigma_px if axis_px is None else axis_px
+    ball = update_eyeball(ball, _eyeball_sample(candidates, eyeballs, index, log_odds, a_px, axis, t_s, p), t_s, p.ball)
+    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, rates, ball)
+
+
+def _eyeball_sample(candidates: Candidates, eyeballs: Sequence[FloatArray], index: int, log_odds: float, a_px: float,
+                    axis_px: float, t_s: float, p: AmbiguityParams) -> Eyeball | None:
+    """What this frame teaches the tracked eyeball centre: the chosen candidate's centre, with its variance (the
+    normal's error times the depth, and the iris centre's error), when the choice is sure
+    (``eyeball_update_log_odds``) and the view oblique (the two candidates' centres at least
+    ``eyeball_update_apart_mm`` apart). Not from frontal views: there the pick is decided by the tracked centre
+    itself, and its samples would pull it after its own error."""
+    if abs(log_odds) < p.eyeball_update_log_odds or \
+            float(np.linalg.norm(eyeballs[0] - eyeballs[1])) < p.eyeball_update_apart_mm:
+        return None
+    chosen = candidates[index]
+    var_n = (p.depth_mm * normal_sigma(chosen.normal, chosen.center, a_px, axis_px)) ** 2
+    return Eyeball(eyeballs[index], var_n + p.ball.center_sigma_mm**2, t_s)
 
 
 def _project(p: FloatArray, K: FloatArray) -> FloatArray:
@@ -523,19 +708,24 @@ def pose_confidence(
     jump_deg: float | None,
     consistency_mm: float,
     consistency_deg: float,
+    noise_deg: float = 0.0,
+    ellipse_noise_deg: float = 0.0,
 ) -> float:
     """Confidence in [0, 1] = fit x ambiguity x temporal consistency.
 
     - fit: the fit stage's confidence (clipped to [0, 1], NaN -> 0);
-    - ambiguity: 1 when the candidates are within ``frontal_deg`` (a wrong pick costs less than that),
-      else ``0.5 + 0.5 * margin`` (0.5 = a coin flip);
-    - temporal: ``exp(-(jump_mm / consistency_mm)^2 / 2 - (jump_deg / consistency_deg)^2 / 2)`` from
-      the raw measurement's distance to the predicted pose (:func:`predict_pose`), so steady motion
-      is not penalised; 1 without history (``None``).
+    - ambiguity: 1 when the candidates are within ``max(frontal_deg, 3 ellipse_noise_deg)`` (a wrong pick costs
+      less than that, or no more than the ellipse normal's own expected error), else ``0.5 + 0.5 * margin``
+      (0.5 = a coin flip);
+    - temporal: ``exp(-(jump_mm / consistency_mm)^2 / 2 - (jump_deg / c_deg)^2 / 2)`` with
+      ``c_deg = hypot(consistency_deg, 2 noise_deg)``, from the raw measurement's distance to the predicted pose
+      (:func:`predict_pose`), so steady motion and the reported normal's expected error ``noise_deg`` are not
+      penalised; 1 without history (``None``).
     """
     fit = min(1.0, max(0.0, fit_confidence)) if math.isfinite(fit_confidence) else 0.0
-    ambiguity = 1.0 if choice.separation_deg < frontal_deg else 0.5 + 0.5 * choice.margin
+    ambiguity = 1.0 if choice.separation_deg < max(frontal_deg, 3.0 * ellipse_noise_deg) else 0.5 + 0.5 * choice.margin
     temporal = 1.0
     if jump_mm is not None and jump_deg is not None:
-        temporal = math.exp(-0.5 * (jump_mm / consistency_mm) ** 2 - 0.5 * (jump_deg / consistency_deg) ** 2)
+        c_deg = math.hypot(consistency_deg, 2.0 * noise_deg)
+        temporal = math.exp(-0.5 * (jump_mm / consistency_mm) ** 2 - 0.5 * (jump_deg / c_deg) ** 2)
     return float(min(1.0, max(0.0, fit * ambiguity * temporal)))

@@ -1,37 +1,52 @@
-"""The pose stage as a state machine: camera calibration + iris fits in, eye poses out (no I/O).
+"""The pose stage as a state machine: camera calibration + iris fits (+ the arm's camera pose) in, eye poses
+out (no I/O).
 
 Every "iris" message gives exactly one "eye" message (tracked or not), with the fit's header, so
-downstream sees every frame. Counters: ``received.<topic>``, ``published.eye``, ``tracked``,
+downstream sees every frame. The one estimator of the gaze: the ellipse's two solutions, the sclera centre
+and the eyeball centre (tracked in the robot base when ``arm/state`` reports the camera's pose, where it stays
+put while the camera moves; else in the camera's frame) resolve the ambiguity; the reported normal fuses the
+ellipse's normal with the direction from the tracked eyeball centre (best near frontal views, where the
+ellipse hardly tells its tilt); the filter runs in that world frame, so a moving camera adds no lag.
+
+Counters: ``received.<topic>``, ``published.eye``, ``tracked``,
 ``untracked.<reason>`` (``not_found``, ``no_calibration``) and ``rejected.<reason>`` for bad input
 (``bad_ellipse``, ``outside_image``, ``too_small``, ``too_oblique``, ``degenerate``, ``bad_sclera``,
-``bad_calibration``, ``wrong_type``, ``unknown_topic``).
+``bad_calibration``, ``bad_arm_state``, ``wrong_type``, ``unknown_topic``); ``gaze.fused`` / ``gaze.disagree``
+count frames whose normal took the eyeball centre in, or where the two disagreed (the normal alone is used and
+the confidence halved), ``world_changed`` restarts of the history when the camera's pose came or went.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
 
-from schemas import CameraCalibration, EllipseMsg, EyePose, IrisFit, Message
+from schemas import ArmState, CameraCalibration, EllipseMsg, EyePose, IrisFit, Message
 from services.common.geometry import Ellipse, FloatArray, angle_between_deg
+from services.common.transforms import BadPose, checked_pose_from_msg
 from services.pose.config import PoseConfig
 from services.pose.core import (
     AmbiguityState,
     CirclePose,
     PoseError,
     PoseFilterState,
+    axis_sigma_px,
+    camera_pose_at,
     exact_pose,
     filter_pose,
+    fuse_gaze,
+    gaze_confidence,
     implied_eyeball_center,
     paper_pose,
     pose_confidence,
     predict_pose,
+    to_camera,
     track_ambiguity,
     undistort_ellipse,
     undistort_point,
@@ -43,6 +58,7 @@ T = TypeVar("T")
 LOG_EVERY = 100  # a repeated rejection reason is logged at its 1st, 100th, 200th... occurrence
 DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
 OPENCV_D_LENGTHS = (0, 4, 5, 8, 12, 14)
+CAMERA_HISTORY = 512  # arm/state camera poses kept (4 s at 125 Hz)
 
 
 class Rejected(ValueError):
@@ -70,7 +86,8 @@ class Camera:
 
 
 class PoseNode:
-    """``handle("camera_info", CameraCalibration)`` -> []; ``handle("iris", IrisFit)`` -> [("eye", EyePose)]."""
+    """``handle("camera_info", CameraCalibration)`` -> []; ``handle("arm/state", ArmState)`` -> [];
+    ``handle("iris", IrisFit)`` -> [("eye", EyePose)]."""
 
     def __init__(self, config: PoseConfig | None = None) -> None:
         self.config = config if config is not None else PoseConfig()
@@ -81,6 +98,9 @@ class PoseNode:
         self._filter: PoseFilterState | None = None  # kept even with filter_enabled=False: history
         self._ambiguity: AmbiguityState | None = None
         self._ambiguity_params = self.config.ambiguity_params()
+        self._eyeball_params = self.config.eyeball_params()
+        self._cameras: deque[tuple[int, FloatArray]] = deque(maxlen=CAMERA_HISTORY)  # (stamp_ns, T_base_cam)
+        self._world: str | None = None  # the frame the history is kept in: "base" or "camera"
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         self.counters[f"received.{topic}"] += 1
@@ -91,7 +111,10 @@ class PoseNode:
             out = self._eye_pose(msg)
             self.counters["published.eye"] += 1
             return [("eye", out)]
-        reason = "wrong_type" if topic in ("camera_info", "iris") else "unknown_topic"
+        if topic == "arm/state" and isinstance(msg, ArmState):
+            self._set_arm_state(msg)
+            return []
+        reason = "wrong_type" if topic in ("camera_info", "iris", "arm/state") else "unknown_topic"
         self._reject(Rejected(reason, f"topic {topic!r} got {type(msg).__name__}"))
         return []
 
@@ -108,6 +131,27 @@ class PoseNode:
             self._filter = None
             self._ambiguity = None
         self._camera = camera
+
+    def _set_arm_state(self, msg: ArmState) -> None:
+        """Keep the camera's reported pose in the base frame (in stamp order; an out-of-order report is dropped)."""
+        if msg.camera is None or not msg.connected:
+            return
+        try:
+            msg.validate()
+            T = checked_pose_from_msg(msg.camera)
+        except (ValueError, BadPose) as exc:
+            self._reject(Rejected("bad_arm_state", f"arm/state seq={msg.header.seq}: {exc}"))
+            return
+        stamp = msg.header.stamp_ns
+        if self._cameras and stamp <= self._cameras[-1][0]:
+            return
+        self._cameras.append((stamp, T))
+
+    def _world_pose(self, stamp_ns: int) -> tuple[FloatArray, str]:
+        """The camera's pose in the world the history is kept in, at ``stamp_ns``: the base frame when the arm
+        reported the camera's pose near then, else the camera's own frame (identity)."""
+        T = camera_pose_at(self._cameras, stamp_ns, round(self.config.camera_pose_max_gap_ms * 1e6))
+        return (np.eye(4), "camera") if T is None else (T, "base")
 
     # ------------------------------------------------------------------ iris -> eye
 
@@ -138,22 +182,41 @@ class PoseNode:
         solve = exact_pose if cfg.method == "exact" else paper_pose
         candidates = _pose_step(solve, ellipse, cam.K, cfg.iris_radius_mm)
         t_s = msg.header.stamp_ns * 1e-9
+        T, world = self._world_pose(msg.header.stamp_ns)
+        if world != self._world:
+            if self._world is not None:
+                self.counters["world_changed"] += 1
+            self._world, self._ambiguity, self._filter = world, None, None
         history = self._recent_history(t_s)
+        ep = self._eyeball_params
+        axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
         choice, self._ambiguity = track_ambiguity(self._ambiguity, candidates, sclera_und, cam.K, ellipse.a, t_s,
-                                                  self._ambiguity_params)
-        raw = choice.pose
+                                                  self._ambiguity_params, T, axis)
+        ball = self._ambiguity.eyeball if cfg.gaze_fusion else None
+        depth = self._ambiguity_params.depth_mm
+        gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, axis)
+        self.counters["gaze.fused"] += gaze.fused
+        self.counters["gaze.disagree"] += gaze.disagree
+        R = T[:3, :3]
+        raw_w = CirclePose(center=R @ choice.pose.center + T[:3, 3], normal=R @ gaze.normal)
         predicted = predict_pose(history, t_s) if history else None
-        jump_mm = float(np.linalg.norm(raw.center - predicted.center)) if predicted else None
-        jump_deg = angle_between_deg(raw.normal, predicted.normal) if predicted else None
-        pose = self._update_filter(raw, t_s)
+        jump_mm = float(np.linalg.norm(raw_w.center - predicted.center)) if predicted else None
+        jump_deg = angle_between_deg(raw_w.normal, predicted.normal) if predicted else None
+        pose_w = self._update_filter(raw_w, t_s)
+        center = R.T @ (pose_w.center - T[:3, 3])
+        normal = R.T @ pose_w.normal
         confidence = pose_confidence(msg.confidence, choice, cfg.frontal_deg, jump_mm, jump_deg,
-                                     cfg.consistency_mm, cfg.consistency_deg)
-        eyeball = implied_eyeball_center(pose.center, pose.normal, cfg.eyeball_radius_mm, cfg.iris_radius_mm)
+                                     cfg.consistency_mm, cfg.consistency_deg, math.degrees(gaze.sigma_rad),
+                                     math.degrees(gaze.ellipse_sigma_rad))
+        confidence *= gaze_confidence(gaze)
+        eyeball = to_camera(T, ball.center) if ball is not None else \
+            implied_eyeball_center(center, normal, cfg.eyeball_radius_mm, cfg.iris_radius_mm)
         self.counters["tracked"] += 1
         return EyePose(
-            header=msg.header, tracked=True, center_mm=_vec3(pose.center), normal=_vec3(pose.normal),
+            header=msg.header, tracked=True, center_mm=_vec3(center), normal=_vec3(normal),
             eyeball_center_mm=_vec3(eyeball), confidence=confidence, iris=msg.iris,
             sclera_center_px=sclera, method=cfg.method, ambiguity=choice.rule,
+            gaze_sigma_deg=math.degrees(gaze.sigma_rad),
         )
 
     def _sclera(self, msg: IrisFit) -> tuple[float, float] | None:

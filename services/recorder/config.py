@@ -9,6 +9,7 @@ from pathlib import Path
 
 import msgspec
 
+from services.common.anatomy import STANDOFF_MM
 from services.common.errors import BadInput
 
 
@@ -40,10 +41,10 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     #: seconds between explicit flushes of the MCAP log and the Rerun sinks (about what a SIGKILL can lose)
     flush_period_s: float = 0.5
     #: the stand-off distance drawn on the gaze axis (where the arm puts the camera), mm
-    standoff_mm: float = 209.0
+    standoff_mm: float = STANDOFF_MM
     #: length of the drawn gaze arrow, mm
     gaze_arrow_mm: float = 25.0
-    #: where the Rerun CLI server keeps its config and data (analytics off); "" = <project>/.cache/xdg
+    #: where the Rerun CLI server keeps its config and data (analytics off); "" = $XDG_CACHE_HOME/irisnav/rerun
     rerun_home: str = ""
 
     def validate(self) -> None:

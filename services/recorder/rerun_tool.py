@@ -3,8 +3,9 @@
 ``rr.serve_grpc`` binds 0.0.0.0, so the live server is the CLI's own (``rerun --serve-grpc --bind
 127.0.0.1``), with no window; viewers connect to it with ``rerun --connect
 rerun+http://127.0.0.1:PORT/proxy``. The CLI turns analytics on at its first run and keeps its
-state in the user's folders: every child gets XDG folders inside the project (``.cache/xdg``, as
-the Makefile sets them) with analytics switched off before it starts.
+state in the user's folders: every child gets XDG folders of its own with analytics switched off
+before it starts (the server: ``rerun_home``, by default ``$XDG_CACHE_HOME/irisnav/rerun``; a repair:
+a temporary folder).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import logging
 import os
 import socket
 import subprocess
+import tempfile
 import time
 import urllib.parse
 import uuid
@@ -26,13 +28,17 @@ from services.recorder.config import RecorderConfig
 
 log = logging.getLogger("irisnav.recorder")
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
 SERVER_START_TIMEOUT_S = 15.0
 
 
+def user_cache_dir() -> Path:
+    """irisnav's folder in the user's cache: ``$XDG_CACHE_HOME/irisnav``, by default ``~/.cache/irisnav``."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "irisnav"
+
+
 def rerun_home(setting: str = "") -> Path:
-    """Where Rerun CLI children keep their state: ``setting`` or ``<project>/.cache/xdg``."""
-    return Path(setting) if setting else PROJECT_ROOT / ".cache" / "xdg"
+    """Where Rerun CLI children keep their state: ``setting`` or ``$XDG_CACHE_HOME/irisnav/rerun``."""
+    return Path(setting) if setting else user_cache_dir() / "rerun"
 
 
 def cli_env(home: Path) -> dict[str, str]:
@@ -114,10 +120,14 @@ def server_url(cfg: RecorderConfig) -> str:
     return f"rerun+http://{host}:{cfg.serve_port}/proxy"
 
 
-def repair_rrd(src: Path, dst: Path, home: Path) -> None:
+def repair_rrd(src: Path, dst: Path, home: Path | None = None) -> None:
     """Rewrite a recording a killed recorder left (no footer, maybe a cut-off last message) as a
     complete one. The viewer and ``rerun rrd`` read such a file as it is; ``rerun.chunk.RrdReader``
-    refuses a cut-off message, hence ``rerun rrd merge``, whose decoder stops at it."""
+    refuses a cut-off message, hence ``rerun rrd merge``, whose decoder stops at it. The CLI child
+    keeps its state in ``home``, by default a temporary folder removed afterwards (it writes nothing else)."""
+    if home is None:
+        with tempfile.TemporaryDirectory(prefix="irisnav-rerun-") as tmp:
+            return repair_rrd(src, dst, Path(tmp))
     disable_analytics(home)
     r = subprocess.run([str(cli_path()), "rrd", "merge", str(src), "-o", str(dst)], env=cli_env(home),
                        capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=600)

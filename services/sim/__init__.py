@@ -5,19 +5,17 @@
   ``scene.spec(i)`` gives a frame's inputs (swap its ``T_cam_world`` for closed-loop simulation),
   ``scene.render(i)`` the frame;
 - :func:`write_scene`: ``SCENE.mp4``, ``SCENE.camera.yaml``, ``SCENE.truth.jsonl`` (``irisnav render``);
-- :func:`random_training_sample`: domain-randomized detector training images with iris/sclera boxes.
 - :mod:`services.sim.domains`: the surgical-microscope and mono NIR looks (scenes ``surgery1080``, ``nir384``).
 """
 
 from services.sim.appearance import Appearance, Bar, Disc, Lids, Light, Look, ShadowBand, Textures, ideal_appearance
 from services.sim.errors import SynthError
-from services.sim.model import EyeState, look_at, make_pose, rot_x, rot_y, rot_z
+from services.sim.model import EyeState
 from services.sim.render import render
 from services.sim.scenes import SCENES, FrameSpec, Scene, camera_for, get_scene
 from services.sim.textures import make_textures
-from services.sim.training import box_to_yolo, random_training_sample
 from services.sim.truth import Box, Truth
-from services.sim.video import ScenePaths, camera_yaml, write_scene
+from services.sim.video import ScenePaths, write_scene
 
 __all__ = [
     "SCENES",
@@ -36,18 +34,10 @@ __all__ = [
     "SynthError",
     "Textures",
     "Truth",
-    "box_to_yolo",
     "camera_for",
-    "camera_yaml",
     "get_scene",
     "ideal_appearance",
-    "look_at",
-    "make_pose",
     "make_textures",
-    "random_training_sample",
     "render",
-    "rot_x",
-    "rot_y",
-    "rot_z",
     "write_scene",
 ]

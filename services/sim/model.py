@@ -20,81 +20,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.common.transforms import rotation_between
 from services.sim.errors import SynthError
 
 FloatArray = NDArray[np.float64]
 
-DEFAULT_EYEBALL_RADIUS_MM = 12.0
-DEFAULT_IRIS_RADIUS_MM = 5.9
 DEFAULT_PUPIL_RADIUS_MM = 2.0
-
-
-def rot_x(deg: float) -> FloatArray:
-    """Right-handed rotation about x by ``deg`` degrees."""
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(deg: float) -> FloatArray:
-    """Right-handed rotation about y by ``deg`` degrees."""
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(deg: float) -> FloatArray:
-    """Right-handed rotation about z by ``deg`` degrees."""
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rotation_between(a: FloatArray, b: FloatArray) -> FloatArray:
-    """The smallest rotation taking unit vector ``a`` to unit vector ``b`` (a half turn if opposite)."""
-    a = np.asarray(a, dtype=np.float64) / np.linalg.norm(a)
-    b = np.asarray(b, dtype=np.float64) / np.linalg.norm(b)
-    axis = np.cross(a, b)
-    s, c = float(np.linalg.norm(axis)), float(np.dot(a, b))
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        k = np.cross(a, helper)
-        k /= np.linalg.norm(k)
-        return 2.0 * np.outer(k, k) - np.eye(3)
-    k = axis / s
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
-
-
-def make_pose(rotation: FloatArray, translation: FloatArray) -> FloatArray:
-    """4x4 rigid transform from a rotation matrix and a translation."""
-    T = np.eye(4)
-    T[:3, :3] = rotation
-    T[:3, 3] = translation
-    return T
-
-
-WORLD_UP = (0.0, -1.0, 0.0)  # -y: "up" in a frame aligned with a level OpenCV camera
-
-
-def look_at(
-    camera_position: FloatArray, target: FloatArray, up: tuple[float, float, float] = WORLD_UP
-) -> FloatArray:
-    """``T_cam_world`` of a camera at ``camera_position`` (world) whose optical axis passes through ``target``.
-
-    ``up`` is the world direction that should appear upwards in the image (image -y).
-    """
-    p = np.asarray(camera_position, dtype=np.float64)
-    z = np.asarray(target, dtype=np.float64) - p
-    if np.linalg.norm(z) < 1e-9:
-        raise SynthError("look_at: camera_position equals target")
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, dtype=np.float64))
-    if np.linalg.norm(x) < 1e-9:
-        raise SynthError("look_at: up is parallel to the viewing direction")
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R_world_cam = np.column_stack([x, y, z])
-    return make_pose(R_world_cam.T, -R_world_cam.T @ p)
 
 
 def _vec3(name: str, value: object) -> FloatArray:
@@ -111,8 +43,8 @@ class EyeState:
     eyeball_center_mm: FloatArray
     gaze: FloatArray
     head_rotation: FloatArray = field(default_factory=lambda: np.eye(3))
-    eyeball_radius_mm: float = DEFAULT_EYEBALL_RADIUS_MM
-    iris_radius_mm: float = DEFAULT_IRIS_RADIUS_MM
+    eyeball_radius_mm: float = EYEBALL_RADIUS_MM
+    iris_radius_mm: float = IRIS_RADIUS_MM
     pupil_radius_mm: float = DEFAULT_PUPIL_RADIUS_MM
 
     def __post_init__(self) -> None:

@@ -13,19 +13,27 @@ The closed-loop arm scenarios (:data:`ARM_SCENARIOS`, :func:`get_arm_scenario`) 
 eye rig's frame, with a reference camera at the origin looking along +z at the eye 210 mm away, and the eye turning
 about the rig's x axis (the paper's motor axis, "the world x axis"). :class:`ArmScenario` adds where the arm's
 camera starts in that frame and, for the step protocol, the :class:`EyeSteps` schedule the arm benchmark measures.
+The eye-motion scripts of ``irisnav bench closedloop`` (:data:`EYE_SCRIPTS`: sweeps, saccades, tremor, blinks, a
+shadow crossing; :class:`EyeScript`) are closed-loop scenarios on the same rig: ``eye-NAME`` (60 s at 30 frames/s)
+or ``eye-NAME@SECONDSs[@FPSfps]``.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, partial
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from services.common.anatomy import EYEBALL_RADIUS_MM as DEFAULT_EYEBALL_RADIUS_MM
+from services.common.anatomy import IRIS_RADIUS_MM as DEFAULT_IRIS_RADIUS_MM
 from services.common.geometry import Intrinsics
+from services.common.transforms import rot_x, rot_y, rotation_between
 from services.sim.appearance import (
     BACKDROP_COLORS,
     IRIS_COLORS,
@@ -49,14 +57,7 @@ from services.sim.domains import (
     swab,
 )
 from services.sim.errors import SynthError
-from services.sim.model import (
-    DEFAULT_EYEBALL_RADIUS_MM,
-    DEFAULT_IRIS_RADIUS_MM,
-    EyeState,
-    rot_x,
-    rot_y,
-    rotation_between,
-)
+from services.sim.model import EyeState
 from services.sim.render import render
 from services.sim.textures import make_textures
 from services.sim.truth import Truth
@@ -548,7 +549,7 @@ class ArmScenario:
     """
 
     scene: Scene
-    motion: EyeSteps | EyeSweep | None
+    motion: EyeSteps | EyeSweep | EyeScript | None
     camera_start_view_deg: float = 8.0
     camera_start_offset_mm: tuple[float, float, float] = (5.0, -4.0, -15.0)
     standoff_mm: float = ARM_STANDOFF_MM
@@ -600,20 +601,434 @@ def _arm640sweep() -> ArmScenario:
                                   "x axis (20 s period, loops seamlessly), 640x480", motion, 642), motion)
 
 
+# ------------------------------------------------------------------------- closed-loop eye-motion scripts
+# What ``irisnav bench closedloop`` plays on the arm scenarios' rig: named eye movements (turns about the rig's x
+# axis, as in arm640*, and about its y axis), blinks and shadows, each with a fixed seed. ``eye-NAME`` is a script
+# at its default length and frame rate; ``eye-NAME@SECONDSs`` and ``eye-NAME@SECONDSs@FPSfps`` another (the
+# scenario name capture's ``synthetic-arm:`` is given).
+
+SCRIPT_FPS = 30.0
+SCRIPT_SECONDS = 60.0
+#: the eye rests this long at the start of every script while the arm acquires it
+SCRIPT_ACQUIRE_S = 4.0
+#: peak speed of a minimum-jerk move over its mean speed
+MIN_JERK_PEAK = 1.875
+
+
+def min_jerk(u: float) -> float:
+    """The minimum-jerk profile from 0 to 1 over ``u`` in [0, 1] (zero speed and acceleration at both ends)."""
+    u = min(1.0, max(0.0, u))
+    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+def script_gaze(x_deg: float, y_deg: float) -> F64:
+    """The gaze after turning the eye by ``x_deg`` about the rig's x axis, then ``y_deg`` about its y axis."""
+    return rot_y(y_deg) @ rot_x(x_deg) @ FACING
+
+
+def gaze_angle_deg(a: tuple[float, float], b: tuple[float, float]) -> float:
+    """The angle between the gazes of two (x_deg, y_deg) turns."""
+    c = float(np.dot(script_gaze(*a), script_gaze(*b)))
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+@dataclass(frozen=True)
+class Move:
+    """A minimum-jerk turn of the eye to ``x_deg`` (about the rig's x axis) and ``y_deg`` (about its y axis), from
+    ``start_s`` for ``duration_s`` scenario seconds."""
+
+    start_s: float
+    duration_s: float
+    x_deg: float
+    y_deg: float
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class Wave:
+    """``amplitude_deg * sin(2 pi (t - start_s) / period_s)`` about the rig's ``axis`` for ``cycles`` whole periods
+    from ``start_s`` (0 outside them: it starts and ends at rest), added to the moves."""
+
+    axis: Literal["x", "y"]
+    amplitude_deg: float
+    period_s: float
+    start_s: float
+    cycles: int = 1
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.cycles * self.period_s
+
+    def at(self, t_s: float) -> float:
+        if not self.start_s <= t_s <= self.end_s:
+            return 0.0
+        return self.amplitude_deg * math.sin(2.0 * math.pi * (t_s - self.start_s) / self.period_s)
+
+
+@dataclass(frozen=True)
+class Blink:
+    """The upper lid closing over ``close_s`` from ``start_s``, shut for ``shut_s``, reopening over ``open_s``."""
+
+    start_s: float
+    close_s: float = 0.09
+    shut_s: float = 0.06
+    open_s: float = 0.15
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.close_s + self.shut_s + self.open_s
+
+    def closure(self, t_s: float) -> float:
+        """0 open .. 1 shut at ``t_s``."""
+        u = t_s - self.start_s
+        if u <= 0.0 or t_s >= self.end_s:
+            return 0.0
+        if u < self.close_s:
+            return smoothstep(u / self.close_s)
+        if u < self.close_s + self.shut_s:
+            return 1.0
+        return 1.0 - smoothstep((u - self.close_s - self.shut_s) / self.open_s)
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """A shadow band crossing the whole image over ``[start_s, start_s + duration_s]``: its centre line (at
+    ``angle_deg``, see :class:`ShadowBand`) moves from one side to the other (``reverse``: the other way)."""
+
+    start_s: float
+    duration_s: float
+    angle_deg: float
+    reverse: bool = False
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+    def progress(self, t_s: float) -> float | None:
+        """How far across (0..1) at ``t_s``, None outside the crossing."""
+        if not self.start_s <= t_s <= self.end_s:
+            return None
+        u = (t_s - self.start_s) / self.duration_s
+        return 1.0 - u if self.reverse else u
+
+
+@dataclass(frozen=True)
+class EyeScript:
+    """A scripted eye (scenario seconds): at rest at ``start_deg`` (x, y turn), then the ``moves`` in order (each
+    from where the eye is), with the ``waves`` (sweeps, tremor) added on top; ``blinks`` close the lids and
+    ``crossings`` pass shadows over the eye. For the first ``acquire_s`` the eye rests (the arm acquires it)."""
+
+    name: str
+    duration_s: float
+    moves: tuple[Move, ...] = ()
+    waves: tuple[Wave, ...] = ()
+    blinks: tuple[Blink, ...] = ()
+    crossings: tuple[Crossing, ...] = ()
+    acquire_s: float = SCRIPT_ACQUIRE_S
+    start_deg: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not (self.duration_s > 0 and 0 <= self.acquire_s < self.duration_s):
+            raise SynthError(f"EyeScript {self.name} needs duration_s > acquire_s >= 0: {self.duration_s}, "
+                             f"{self.acquire_s}")
+        end = 0.0
+        for m in self.moves:
+            if m.duration_s <= 0 or m.start_s < end:
+                raise SynthError(f"EyeScript {self.name}: moves must have durations > 0 and not overlap: {m}")
+            end = m.end_s
+        events: tuple[Move | Wave | Blink | Crossing, ...] = (*self.moves, *self.waves, *self.blinks, *self.crossings)
+        late = [e for e in events if e.end_s > self.duration_s + 1e-9]
+        if late:
+            raise SynthError(f"EyeScript {self.name}: {late[0]} ends after the script ({self.duration_s:g} s)")
+
+    def angles_at(self, t_s: float) -> tuple[float, float]:
+        """The eye's (x, y) turn in degrees at ``t_s``."""
+        x, y = self.start_deg
+        for m in self.moves:
+            if t_s <= m.start_s:
+                break
+            u = min_jerk((t_s - m.start_s) / m.duration_s)
+            x, y = x + (m.x_deg - x) * u, y + (m.y_deg - y) * u
+        for w in self.waves:
+            if w.axis == "x":
+                x += w.at(t_s)
+            else:
+                y += w.at(t_s)
+        return x, y
+
+    def angle_at(self, t_s: float) -> float:
+        """The turn about the rig's x axis (as :class:`EyeSteps` and :class:`EyeSweep` give it)."""
+        return self.angles_at(t_s)[0]
+
+    def gaze_at(self, t_s: float) -> F64:
+        return script_gaze(*self.angles_at(t_s))
+
+    def lid_closure(self, t_s: float) -> float:
+        """0 (open) .. 1 (shut)."""
+        return max((b.closure(t_s) for b in self.blinks), default=0.0)
+
+
+def _fixations(rng: np.random.Generator, start_s: float, end_s: float, low_s: float, high_s: float) -> list[float]:
+    """Times from ``start_s`` on, ``low_s``..``high_s`` apart, up to ``end_s``."""
+    out, t = [], start_s + float(rng.uniform(low_s, high_s))
+    while t < end_s:
+        out.append(t)
+        t += float(rng.uniform(low_s, high_s))
+    return out
+
+
+#: the sweeps: +-30 deg at a peak of 10 deg/s
+SWEEP_AMPLITUDE_DEG = 30.0
+SWEEP_PERIOD_S = 2.0 * math.pi * SWEEP_AMPLITUDE_DEG / 10.0
+
+
+def sweep_script(duration_s: float, seed: int) -> EyeScript:
+    """slow sinusoidal sweeps of +-30 deg (10 deg/s at the centre, 18.8 s a sweep), about the rig's x axis, then
+    its y axis, in turn, as many as fit; then rest to the end"""
+    del seed  # nothing random
+    n = max(1, math.floor((duration_s - SCRIPT_ACQUIRE_S - 1.0) / SWEEP_PERIOD_S))
+    waves = tuple(Wave("x" if k % 2 == 0 else "y", SWEEP_AMPLITUDE_DEG, SWEEP_PERIOD_S,
+                       SCRIPT_ACQUIRE_S + k * SWEEP_PERIOD_S) for k in range(n))
+    return EyeScript("sweep", max(duration_s, waves[-1].end_s + 1.0), waves=waves)
+
+
+#: saccades: amplitude, peak speed, fixation and the box the eye stays in (deg about x and y)
+SACCADE_DEG = (10.0, 20.0)
+SACCADE_PEAK_DEG_S = (300.0, 500.0)
+SACCADE_FIXATION_S = (1.0, 2.0)
+SACCADE_BOX_DEG = 20.0
+
+
+def _saccade_target(rng: np.random.Generator, pos: tuple[float, float]) -> tuple[float, float]:
+    """A point 10-20 deg (gaze angle) from ``pos`` in a random direction, inside the box."""
+    for _ in range(200):
+        amp, theta = float(rng.uniform(*SACCADE_DEG)), float(rng.uniform(0.0, 2.0 * math.pi))
+        to = (pos[0] + amp * math.cos(theta), pos[1] + amp * math.sin(theta))
+        if max(abs(to[0]), abs(to[1])) <= SACCADE_BOX_DEG and \
+                SACCADE_DEG[0] <= gaze_angle_deg(pos, to) <= SACCADE_DEG[1]:
+            return to
+    raise SynthError(f"no saccade target from {pos}")  # pragma: no cover - the box always has room
+
+
+def saccade_script(duration_s: float, seed: int) -> EyeScript:
+    """saccade-like jumps of 10-20 deg in random directions (the eye within +-20 deg about x and y), each a
+    minimum-jerk movement peaking at 300-500 deg/s (40-120 ms), then a fixation of 1-2 s"""
+    rng = np.random.default_rng([seed, 0x5ACC])
+    duration_s = max(duration_s, SCRIPT_ACQUIRE_S + 4.0)
+    moves: list[Move] = []
+    pos, t = (0.0, 0.0), SCRIPT_ACQUIRE_S
+    while True:
+        to = _saccade_target(rng, pos)
+        move_s = MIN_JERK_PEAK * gaze_angle_deg(pos, to) / float(rng.uniform(*SACCADE_PEAK_DEG_S))
+        if t + move_s + SACCADE_FIXATION_S[0] > duration_s:
+            break
+        moves.append(Move(t, move_s, *to))
+        pos, t = to, t + move_s + float(rng.uniform(*SACCADE_FIXATION_S))
+    return EyeScript("saccades", duration_s, moves=tuple(moves))
+
+
+TREMOR_FIXATION_DEG = (6.0, -4.0)
+#: ocular drift and tremor: (axis, amplitude deg, period s); their speeds add up to < 1.5 deg/s
+TREMOR_WAVES: tuple[tuple[Literal["x", "y"], float, float], ...] = (("x", 0.1, 1.4), ("y", 0.08, 0.75))
+MICROSACCADE_DEG = (0.1, 0.5)
+MICROSACCADE_S = 0.025
+MICROSACCADE_EVERY_S = (1.0, 2.5)
+
+
+def tremor_script(duration_s: float, seed: int) -> EyeScript:
+    """fixation with tremor: a slow turn to (6, -4) deg, then drift and tremor (0.1 and 0.08 deg sines) and
+    microsaccades of 0.1-0.5 deg (25 ms) every 1-2.5 s, back towards the fixation point"""
+    rng = np.random.default_rng([seed, 0x7EE])
+    duration_s = max(duration_s, SCRIPT_ACQUIRE_S + 6.0)
+    settle_s = SCRIPT_ACQUIRE_S + 2.0
+    moves = [Move(SCRIPT_ACQUIRE_S, 2.0, *TREMOR_FIXATION_DEG)]
+    pos = TREMOR_FIXATION_DEG
+    for t in _fixations(rng, settle_s + 1.0, duration_s - MICROSACCADE_S - 0.5, *MICROSACCADE_EVERY_S):
+        amp, theta = float(rng.uniform(*MICROSACCADE_DEG)), float(rng.uniform(0.0, 2.0 * math.pi))
+        off = (pos[0] - TREMOR_FIXATION_DEG[0], pos[1] - TREMOR_FIXATION_DEG[1])
+        if math.hypot(*off) > 0.3:  # wandered off: back towards the fixation point
+            theta = math.atan2(-off[1], -off[0]) + float(rng.uniform(-0.5, 0.5))
+        pos = (pos[0] + amp * math.cos(theta), pos[1] + amp * math.sin(theta))
+        moves.append(Move(t, MICROSACCADE_S, *pos))
+    span = duration_s - settle_s - 0.5
+    waves = tuple(Wave(axis, amp, period, settle_s, max(1, math.floor(span / period)))
+                  for axis, amp, period in TREMOR_WAVES)
+    return EyeScript("tremor", duration_s, moves=tuple(moves), waves=waves)
+
+
+BLINK_FIXATION_DEG = (-5.0, 3.0)
+BLINK_EVERY_S = (3.0, 5.0)
+#: the blink script's lids, open: the whole limbus in view at its fixation
+BLINK_LIDS = Lids(half_width_deg=58.0, upper_deg=38.0, lower_deg=36.0, lash_darkening=0.55, shadow=0.3)
+BLINK_LOOK = Look(backdrop="skin", backdrop_color=BACKDROP_COLORS["skin_medium"])
+#: the opening left when shut (deg)
+LIDS_SHUT_DEG = 0.5
+
+
+def blink_script(duration_s: float, seed: int) -> EyeScript:
+    """fixation at (-5, 3) deg after a slow turn, blinking every 3-5 s: the upper lid closes over 90 ms, stays shut
+    60 ms and reopens over 150 ms"""
+    rng = np.random.default_rng([seed, 0xB11])
+    duration_s = max(duration_s, SCRIPT_ACQUIRE_S + 6.0)
+    start = SCRIPT_ACQUIRE_S + 2.0
+    blinks = tuple(Blink(t) for t in _fixations(rng, start, duration_s - 1.0, *BLINK_EVERY_S))
+    return EyeScript("blink", duration_s, moves=(Move(SCRIPT_ACQUIRE_S, 2.0, *BLINK_FIXATION_DEG),), blinks=blinks)
+
+
+def lids_at(lids: Lids, closure: float) -> Lids:
+    """``lids`` with the upper margin lowered by ``closure`` (0 open .. 1 shut) towards the lower one."""
+    shut = -lids.lower_deg + LIDS_SHUT_DEG
+    return replace(lids, upper_deg=lids.upper_deg + (shut - lids.upper_deg) * closure)
+
+
+SHADOW_HOLD_S = 4.0
+SHADOW_TURN_DEG_S = 5.0  # mean speed of the turns between holds
+SHADOW_RANGE_DEG = (12.0, 6.0)
+SHADOW_CROSS_S = 2.5
+SHADOW_EVERY_S = 3.5
+#: the band, in pixels of the 640-wide arm camera (the iris is ~84 px across)
+SHADOW_BAND = ShadowBand(angle_deg=0.0, offset_px=0.0, width_px=110.0, softness_px=18.0, depth=0.7)
+
+
+def shadow_script(duration_s: float, seed: int) -> EyeScript:
+    """sharp-edged shadow bands (70 % dark, 110 px wide) crossing the image one after another (2.5 s each, every
+    3.5 s, at random angles) while the eye holds for 4 s and turns slowly (5 deg/s) to the next point within
+    +-12 deg about x and +-6 about y"""
+    rng = np.random.default_rng([seed, 0x5AD])
+    duration_s = max(duration_s, SCRIPT_ACQUIRE_S + SHADOW_CROSS_S + 2.0)
+    moves: list[Move] = []
+    pos, t = (0.0, 0.0), SCRIPT_ACQUIRE_S + SHADOW_HOLD_S
+    while True:
+        to = (float(rng.uniform(-1.0, 1.0)) * SHADOW_RANGE_DEG[0], float(rng.uniform(-1.0, 1.0)) * SHADOW_RANGE_DEG[1])
+        move_s = max(0.5, gaze_angle_deg(pos, to) / SHADOW_TURN_DEG_S)
+        if t + move_s + 1.0 > duration_s:
+            break
+        moves.append(Move(t, move_s, *to))
+        pos, t = to, t + move_s + SHADOW_HOLD_S
+    crossings: list[Crossing] = []
+    t = SCRIPT_ACQUIRE_S
+    while t + SHADOW_CROSS_S <= duration_s:
+        crossings.append(Crossing(t, SHADOW_CROSS_S, float(rng.uniform(-80.0, 80.0)), bool(rng.integers(2))))
+        t += SHADOW_EVERY_S
+    return EyeScript("shadow", duration_s, moves=tuple(moves), crossings=tuple(crossings))
+
+
+def crossing_band(c: Crossing, u: float, camera: Intrinsics) -> ShadowBand:
+    """The band of crossing ``c`` at progress ``u``: from beyond one image corner to beyond the opposite one."""
+    s = camera.width / 640.0
+    reach = 0.5 * math.hypot(camera.width, camera.height) + s * (SHADOW_BAND.width_px / 2 + SHADOW_BAND.softness_px)
+    return replace(SHADOW_BAND, angle_deg=c.angle_deg, offset_px=-reach + 2.0 * reach * u,
+                   width_px=s * SHADOW_BAND.width_px, softness_px=s * SHADOW_BAND.softness_px)
+
+
+#: the scripts: name -> (builder(duration_s, seed), seed)
+EYE_SCRIPTS: dict[str, tuple[Callable[[float, int], EyeScript], int]] = {
+    "sweep": (sweep_script, 650),
+    "saccades": (saccade_script, 651),
+    "tremor": (tremor_script, 652),
+    "blink": (blink_script, 653),
+    "shadow": (shadow_script, 654),
+}
+SCRIPT_PREFIX = "eye-"
+_SCRIPT_NAME = re.compile(r"^eye-(?P<script>[a-z]+)(?:@(?P<seconds>\d+(?:\.\d+)?)s)?(?:@(?P<fps>\d+(?:\.\d+)?)fps)?$")
+MAX_SCRIPT_SECONDS = 3600.0
+MAX_SCRIPT_FPS = 240.0
+
+
+def eye_script(name: str, duration_s: float = SCRIPT_SECONDS) -> EyeScript:
+    """Script ``name`` (of :data:`EYE_SCRIPTS`) lasting ``duration_s`` (or its shortest, if longer)."""
+    if name not in EYE_SCRIPTS:
+        raise SynthError(f"unknown eye-motion script {name!r}; known: {', '.join(EYE_SCRIPTS)}")
+    if not 0 < duration_s <= MAX_SCRIPT_SECONDS:
+        raise SynthError(f"a script lasts 0..{MAX_SCRIPT_SECONDS:g} s, got {duration_s:g}")
+    build, seed = EYE_SCRIPTS[name]
+    return build(duration_s, seed)
+
+
+def script_scenario_name(script: str, duration_s: float | None = None, fps: float | None = None) -> str:
+    """The closed-loop scenario name of a script: ``eye-NAME``, ``eye-NAME@SECONDSs[@FPSfps]``."""
+    name = f"{SCRIPT_PREFIX}{script}"
+    if duration_s is not None:
+        name += f"@{round(duration_s, 3):g}s"
+    if fps is not None:
+        name += f"{'' if duration_s is not None else f'@{SCRIPT_SECONDS:g}s'}@{round(fps, 3):g}fps"
+    return name
+
+
+def _script_appearance(script: EyeScript, span_s: float) -> Callable[[Textures, float, Intrinsics], Appearance]:
+    """The arm scenarios' lighting (paper_lighting), with the script's lids and shadow crossings at time ``t``."""
+
+    def appearance(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+        app = paper_lighting(textures, t, camera)
+        t_s = t * span_s
+        if script.blinks:
+            app = replace(app, lids=lids_at(BLINK_LIDS, script.lid_closure(t_s)), backdrop_depth_mm=4.0)
+        if script.crossings:
+            bands = [crossing_band(c, u, camera) for c in script.crossings if (u := c.progress(t_s)) is not None]
+            app = replace(app, shadows=tuple(bands))
+        return app
+
+    return appearance
+
+
+def script_scenario(script: str, duration_s: float = SCRIPT_SECONDS, fps: float = SCRIPT_FPS) -> ArmScenario:
+    """The closed-loop scenario of an eye-motion script: the arm scenarios' rig, camera and start, at ``fps``."""
+    if not 0 < fps <= MAX_SCRIPT_FPS:
+        raise SynthError(f"a script's frame rate is 0..{MAX_SCRIPT_FPS:g} frames/s, got {fps:g}")
+    motion = eye_script(script, duration_s)
+    frames = round(motion.duration_s * fps) + 1
+    span_s = (frames - 1) / fps
+
+    def gaze(t: float) -> F64:
+        return motion.gaze_at(t * span_s)
+
+    doc = (EYE_SCRIPTS[script][0].__doc__ or "").split("\n\n")[0]
+    name = script_scenario_name(script) if (duration_s, fps) == (SCRIPT_SECONDS, SCRIPT_FPS) else \
+        script_scenario_name(script, duration_s, fps)
+    scene = Scene(name, f"closed loop, eye-motion script {script} ({motion.duration_s:g} s at {fps:g} frames/s, "
+                  f"640x480): {' '.join(doc.split())}", arm_camera(), _eyeball_at(ARM_STANDOFF_MM), gaze,
+                  BLINK_LOOK if motion.blinks else PAPER_LOOK, _script_appearance(motion, span_s), frames=frames,
+                  fps=fps, seed=EYE_SCRIPTS[script][1])
+    return ArmScenario(scene, motion)
+
+
+def _script_scene(script: str) -> Scene:
+    return script_scenario(script).scene
+
+
+def parse_script_scenario(name: str) -> ArmScenario | None:
+    """The scenario of a script name (``eye-NAME[@SECONDSs][@FPSfps]``), None if ``name`` is not one."""
+    m = _SCRIPT_NAME.match(name)
+    if m is None:
+        return None
+    seconds, fps = m.group("seconds"), m.group("fps")
+    return script_scenario(m.group("script"), float(seconds) if seconds else SCRIPT_SECONDS,
+                           float(fps) if fps else SCRIPT_FPS)
+
+
 #: the closed-loop scenarios (``synthetic-arm:NAME`` in capture); values build a fresh :class:`ArmScenario`
 ARM_SCENARIOS: dict[str, Callable[[], ArmScenario]] = {
     "arm640steps": _arm640steps,
     "arm640short": _arm640short,
     "arm640sweep": _arm640sweep,
     "arm1080": lambda: ArmScenario(_arm1080(), None),
+    **{script_scenario_name(s): partial(script_scenario, s) for s in EYE_SCRIPTS},
 }
 
 
 def get_arm_scenario(name: str) -> ArmScenario:
-    """The closed-loop scenario called ``name``; raises SynthError naming the known ones otherwise."""
-    if name not in ARM_SCENARIOS:
-        raise SynthError(f"unknown closed-loop scenario {name!r}; known: {', '.join(ARM_SCENARIOS)}")
-    return ARM_SCENARIOS[name]()
+    """The closed-loop scenario called ``name`` (or a script's ``eye-NAME@SECONDSs[@FPSfps]``); raises SynthError
+    naming the known ones otherwise."""
+    if name in ARM_SCENARIOS:
+        return ARM_SCENARIOS[name]()
+    scenario = parse_script_scenario(name)
+    if scenario is None:
+        raise SynthError(f"unknown closed-loop scenario {name!r}; known: {', '.join(ARM_SCENARIOS)} (a script "
+                         f"also as {SCRIPT_PREFIX}NAME@SECONDSs or {SCRIPT_PREFIX}NAME@SECONDSs@FPSfps)")
+    return scenario
 
 
 #: every named scene; values build a fresh :class:`Scene` (textures are made on first use)
@@ -637,6 +1052,7 @@ SCENES: dict[str, Callable[[], Scene]] = {
     "arm640steps": lambda: _arm640steps().scene,
     "arm640short": lambda: _arm640short().scene,
     "arm640sweep": lambda: _arm640sweep().scene,
+    **{script_scenario_name(s): partial(_script_scene, s) for s in EYE_SCRIPTS},
 }
 
 

@@ -38,7 +38,7 @@ class Truth:
     sclera_center_px: tuple[float, float] | None
 
     def render_line(self) -> dict[str, object]:
-        """The design.md section 4 render line, as a dict."""
+        """The docs/ARCHITECTURE.md §9 render line, as a dict."""
         e = self.iris
         return {
             "frame": self.frame,

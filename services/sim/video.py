@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
 import cv2
 
-from services.common.geometry import Intrinsics
+from services.common.calibration import ros_camera_info_yaml
 from services.sim.errors import SynthError
 from services.sim.scenes import get_scene
 
@@ -26,27 +26,6 @@ class ScenePaths(NamedTuple):
     video: Path
     camera: Path
     truth: Path
-
-
-def _matrix(rows: int, cols: int, data: Sequence[float]) -> str:
-    values = ", ".join(repr(float(v)) for v in data)
-    return f"  rows: {rows}\n  cols: {cols}\n  data: [{values}]\n"
-
-
-def camera_yaml(camera: Intrinsics, name: str) -> str:
-    """``camera`` as a ROS camera_info YAML, in the layout ROS ``camera_calibration`` writes."""
-    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
-    dist = list(camera.dist) + [0.0] * max(0, 5 - len(camera.dist))
-    return (
-        f"image_width: {camera.width}\n"
-        f"image_height: {camera.height}\n"
-        f"camera_name: {name}\n"
-        "camera_matrix:\n" + _matrix(3, 3, [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0])
-        + "distortion_model: plumb_bob\n"
-        "distortion_coefficients:\n" + _matrix(1, len(dist), dist)
-        + "rectification_matrix:\n" + _matrix(3, 3, [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
-        + "projection_matrix:\n" + _matrix(3, 4, [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0])
-    )
 
 
 def open_video_writer(path: Path, codec: str, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
@@ -77,7 +56,7 @@ def write_scene(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = ScenePaths(out_dir / f"{name}.mp4", out_dir / f"{name}.camera.yaml", out_dir / f"{name}.truth.jsonl")
-    paths.camera.write_text(camera_yaml(scene.camera, name))
+    paths.camera.write_text(ros_camera_info_yaml(scene.camera, name))
     writer = open_video_writer(paths.video, codec, scene.fps, (scene.camera.width, scene.camera.height))
     try:
         with paths.truth.open("w") as truth_file:

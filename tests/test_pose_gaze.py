@@ -1,0 +1,264 @@
+"""The pose stage as the one gaze estimator in the closed loop: the camera's pose from ``arm/state``, the eyeball
+centre tracked in the robot base (where it stays put while the camera moves), the ellipse normal fused with the
+direction from that centre near frontal views, and the mirror solution seen through."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from schemas import ArmState, CameraCalibration, EllipseMsg, EyePose, Header, IrisFit
+from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.common.geometry import (
+    FloatArray,
+    Intrinsics,
+    angle_between_deg,
+    conic_to_ellipse,
+    normalize_ellipse,
+    project_circle_conic,
+)
+from services.common.transforms import interpolate, invert, pose_delta, pose_to_msg, rpy_to_matrix, transform
+from services.pose.config import PoseConfig
+from services.pose.core import (
+    Eyeball,
+    EyeballParams,
+    camera_pose_at,
+    fuse_gaze,
+    mirror_normal,
+    normal_sigma,
+    update_eyeball,
+)
+from services.pose.node import PoseNode
+
+CAM = Intrinsics(1920, 1080, 1400.0, 1400.0, 959.5, 539.5)
+DEPTH = math.sqrt(EYEBALL_RADIUS_MM**2 - IRIS_RADIUS_MM**2)
+FRAME_NS = 33_333_333
+T0_NS = 5_000_000_000
+BALL = np.array([40.0, -20.0, 0.0])  # the eyeball centre in the base frame
+
+
+def _calibration() -> CameraCalibration:
+    return CameraCalibration(header=Header(seq=0, stamp_ns=0), width=CAM.width, height=CAM.height,
+                             distortion_model="plumb_bob", D=(), K=tuple(CAM.K.ravel()))
+
+
+def _camera_facing(gaze_base: FloatArray, distance_mm: float, off_deg: float, roll_deg: float = 0.0) -> FloatArray:
+    """A camera on the gaze axis of an eye at BALL, ``distance_mm`` from the iris, turned ``off_deg`` about its
+    own x axis so that it sees the iris that much obliquely (0: head-on)."""
+    z = -gaze_base / np.linalg.norm(gaze_base)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.column_stack([x, np.cross(z, x), z]) @ rpy_to_matrix(0.0, 0.0, math.radians(roll_deg))
+    iris = BALL + DEPTH * gaze_base
+    T = transform(R, iris - distance_mm * z)
+    turn = transform(rpy_to_matrix(math.radians(off_deg), 0.0, 0.0), np.zeros(3))
+    pivot = transform(np.eye(3), iris)
+    return pivot @ turn @ invert(pivot) @ T
+
+
+def _gaze(pitch_deg: float, yaw_deg: float = 0.0) -> FloatArray:
+    """The eye's gaze in the base: looking up (+z) turned about x by ``pitch`` and about y by ``yaw``."""
+    return rpy_to_matrix(math.radians(pitch_deg), math.radians(yaw_deg), 0.0) @ np.array([0.0, 0.0, 1.0])
+
+
+def _fit(i: int, T_base_cam: FloatArray, gaze_base: FloatArray, rng: np.random.Generator | None = None,
+         noise_px: float = 0.0, sclera_px: FloatArray | None = None) -> IrisFit:
+    inv = invert(T_base_cam)
+    ball_cam = inv[:3, :3] @ BALL + inv[:3, 3]
+    n_cam = inv[:3, :3] @ gaze_base
+    e = conic_to_ellipse(project_circle_conic(CAM.K, ball_cam + DEPTH * n_cam, n_cam, IRIS_RADIUS_MM))
+    if rng is not None and noise_px:
+        e = normalize_ellipse(e.cx + rng.normal(0, noise_px), e.cy + rng.normal(0, noise_px),
+                              e.a + rng.normal(0, noise_px), e.b + rng.normal(0, noise_px), e.angle_deg)
+    s = CAM.project(ball_cam)[0] if sclera_px is None else sclera_px
+    return IrisFit(header=Header(seq=i, stamp_ns=T0_NS + i * FRAME_NS, frame_id="cam0"), found=True,
+                   iris=EllipseMsg(*e), confidence=0.9, sclera_center_px=(float(s[0]), float(s[1])))
+
+
+def _arm_state(i: int, T_base_cam: FloatArray, stamp_ns: int | None = None) -> ArmState:
+    return ArmState(header=Header(seq=i, stamp_ns=T0_NS + i * FRAME_NS if stamp_ns is None else stamp_ns),
+                    mode="tracking", tcp=pose_to_msg(T_base_cam), camera=pose_to_msg(T_base_cam), connected=True)
+
+
+def _eye(node: PoseNode, fit: IrisFit) -> EyePose:
+    out = node.handle("iris", fit, now_ns=0)
+    assert len(out) == 1 and isinstance(out[0][1], EyePose)
+    return out[0][1]
+
+
+def _error_deg(pose: EyePose, T_base_cam: FloatArray, gaze_base: FloatArray) -> float:
+    assert pose.tracked and pose.normal is not None
+    return angle_between_deg(T_base_cam[:3, :3] @ np.array(pose.normal), gaze_base)
+
+
+# ---- pure parts -------------------------------------------------------------------------------------------------
+
+
+def test_mirror_normal_is_the_circle_poses_other_solution() -> None:
+    c = np.array([12.0, -8.0, 215.0])
+    los = c / np.linalg.norm(c)
+    n = rpy_to_matrix(math.radians(14.0), math.radians(-6.0), 0.0) @ -los
+    m = mirror_normal(c, n)
+    # same angle to the line of sight, on the other side of it, in the plane of both
+    assert float(m @ los) == pytest.approx(float(n @ los), abs=1e-12)
+    assert abs(float(np.linalg.det(np.column_stack([n, m, los])))) < 1e-12  # coplanar
+    assert np.allclose(mirror_normal(c, m), n, atol=1e-12)
+
+
+def test_the_camera_pose_at_a_frame_is_interpolated_between_reports_or_unknown_beyond_the_gap() -> None:
+    A = transform(np.eye(3), np.array([0.0, 0.0, 0.0]))
+    B = transform(rpy_to_matrix(0.0, 0.0, math.radians(10.0)), np.array([20.0, 0.0, 0.0]))
+    history = [(1_000, A), (21_000, B)]
+    mid = camera_pose_at(history, 11_000, max_gap_ns=50_000)
+    assert mid is not None
+    d, ang = pose_delta(mid, interpolate(A, B, 0.5))
+    assert d < 1e-9 and ang < 1e-9 and mid[0, 3] == pytest.approx(10.0)
+    assert camera_pose_at(history, 1_000, 10) is A  # a report at the very stamp
+    near = camera_pose_at(history, 30_000, max_gap_ns=10_000)  # after the last report, within the gap
+    assert near is B
+    assert camera_pose_at(history, 40_000, max_gap_ns=10_000) is None
+    assert camera_pose_at(history, 11_000, max_gap_ns=5_000) is None  # reports too far apart to interpolate
+    assert camera_pose_at([], 11_000, max_gap_ns=5_000) is None
+
+
+def test_the_normals_error_is_largest_head_on_and_falls_with_obliquity() -> None:
+    c = np.array([0.0, 0.0, 200.0])
+    sig = [math.degrees(normal_sigma(rpy_to_matrix(math.radians(t), 0.0, 0.0) @ np.array([0.0, 0.0, -1.0]), c,
+                                     40.0, 0.2)) for t in (0.0, 3.0, 10.0, 30.0)]
+    assert sig == sorted(sig, reverse=True)
+    assert sig[0] == pytest.approx(6.9, abs=0.1) and sig[2] == pytest.approx(2.4, abs=0.1)
+    assert sig[3] == pytest.approx(0.81, abs=0.02)
+    # a bigger iris, a sharper fit: a smaller error
+    assert normal_sigma(np.array([0.0, 0.0, -1.0]), c, 80.0, 0.1) == pytest.approx(math.radians(sig[0]) / 2)
+
+
+def test_gaze_fusion_pulls_a_frontal_normal_to_the_eyeball_direction_and_gates_a_disagreeing_one() -> None:
+    p = EyeballParams()
+    T = np.eye(4)
+    center = np.array([5.0, -3.0, 210.0])
+    truth = np.array([0.0, 0.0, -1.0])
+    ball = Eyeball(center - DEPTH * truth, 0.001, 0.0)  # well learnt: 0.03 mm
+    noisy = rpy_to_matrix(math.radians(1.5), 0.0, 0.0) @ truth  # the ellipse's normal 1.5 deg off, head on
+    g = fuse_gaze(center, noisy, 60.0, ball, T, DEPTH, p)
+    assert g.fused and not g.disagree
+    assert angle_between_deg(g.normal, truth) < 0.5 < 1.5
+    assert g.sigma_rad < normal_sigma(noisy, center, 60.0, p.axis_sigma_px)
+    # an eyeball centre 8 mm off (a moved head, a wrong track): 37 deg off the normal, beyond what even a head-on
+    # normal's error (5.6 deg here) explains: the normal alone
+    far = Eyeball(ball.center + np.array([8.0, 0.0, 0.0]), 0.01, 0.0)
+    g = fuse_gaze(center, noisy, 60.0, far, T, DEPTH, p)
+    assert g.disagree and not g.fused and np.allclose(g.normal, noisy)
+    assert not fuse_gaze(center, noisy, 60.0, None, T, DEPTH, p).fused
+
+
+def test_the_tracked_eyeball_centre_averages_its_samples_and_its_variance_grows_unobserved() -> None:
+    p = EyeballParams(process_mm2_s=0.1)
+    ball = update_eyeball(None, Eyeball(np.array([1.0, 0.0, 0.0]), 1.0, 0.0), 0.0, p)
+    ball = update_eyeball(ball, Eyeball(np.array([-1.0, 0.0, 0.0]), 1.0, 0.0), 0.0, p)
+    assert ball is not None and ball.var == pytest.approx(0.5) and np.allclose(ball.center, 0.0)
+    assert ball.at(10.0, p).var == pytest.approx(1.5)
+    assert update_eyeball(ball, None, 1.0, p) is ball
+
+
+def test_new_settings_are_validated_naming_the_key() -> None:
+    for key, value in (("camera_pose_max_gap_ms", 0.0), ("ellipse_axis_sigma_px", -1.0),
+                       ("eyeball_process_mm2_s", -0.1), ("gaze_gate_sigmas", float("nan"))):
+        with pytest.raises(ValueError, match=key):
+            PoseConfig(**{key: value}).validate()  # type: ignore[arg-type]
+
+
+# ---- the node in the closed loop --------------------------------------------------------------------------------
+
+
+def _node(**cfg: object) -> PoseNode:
+    node = PoseNode(PoseConfig(filter_enabled=False, **cfg))  # type: ignore[arg-type]
+    node.handle("camera_info", _calibration(), now_ns=0)
+    return node
+
+
+def _run_facing(node: PoseNode, frames: int, seed: int, noise_px: float) -> list[float]:
+    """1 s seen 12 deg obliquely while the camera swings around the eye, then the camera faces the eye's gaze
+    (within 1 deg) while the eye turns slowly about x by +-4 deg: the gaze errors of the frontal part."""
+    rng = np.random.default_rng(seed)
+    errors = []
+    for i in range(frames):
+        pitch = 4.0 * math.sin(2.0 * math.pi * i / 90.0)
+        g = _gaze(pitch)
+        off = 12.0 if i < 30 else 1.0 * math.sin(i / 7.0)
+        T = _camera_facing(g, 210.0, off, roll_deg=0.3 * i)
+        node.handle("arm/state", _arm_state(i, T), now_ns=0)
+        pose = _eye(node, _fit(i, T, g, rng, noise_px))
+        if i >= 40:
+            errors.append(_error_deg(pose, T, g))
+    return errors
+
+
+def test_near_frontal_the_fused_gaze_beats_the_ellipse_normal_alone() -> None:
+    fused_node = _node()
+    fused = _run_facing(fused_node, 240, seed=3, noise_px=0.1)
+    alone = _run_facing(_node(gaze_fusion=False), 240, seed=3, noise_px=0.1)
+    assert fused_node.counters["gaze.fused"] >= 230 and fused_node.counters["gaze.disagree"] == 0
+    assert fused_node.counters["world_changed"] == 0
+    # 0.1 px on the axes of a 39 px iris: the ellipse alone is 6.5 deg off at p95 head-on, fused 0.6 deg
+    assert np.percentile(fused, 95) < 0.25 * np.percentile(alone, 95), (np.percentile(fused, 95),
+                                                                         np.percentile(alone, 95))
+    assert max(fused) < 1.5
+
+
+def test_the_eyeball_centre_is_tracked_in_the_base_while_the_camera_moves() -> None:
+    node = _node()
+    g = _gaze(15.0)
+    for i in range(60):  # the camera moves 60 mm sideways and turns, seeing the iris 10-25 deg obliquely
+        T = _camera_facing(g, 210.0, 10.0 + 0.25 * i) @ transform(np.eye(3), np.array([i * 1.0, 0.0, 0.0]))
+        node.handle("arm/state", _arm_state(i, T), now_ns=0)
+        pose = _eye(node, _fit(i, T, g))
+        assert pose.tracked and _error_deg(pose, T, g) < 1e-3
+    state = node._ambiguity
+    assert state is not None and state.eyeball is not None
+    assert np.linalg.norm(state.eyeball.center - BALL) < 1e-3  # in the base frame: it stayed put
+    eyeball_cam = np.array(pose.eyeball_center_mm)
+    assert np.linalg.norm(T[:3, :3] @ eyeball_cam + T[:3, 3] - BALL) < 1e-3
+
+
+def test_a_sclera_box_on_the_wrong_side_near_frontal_does_not_flip_the_gaze() -> None:
+    """Once the eyeball centre is known, a sclera centre that points to the mirror solution (a biased box)
+    cannot take over while the camera faces the eye (3-6 deg obliquely)."""
+    node = _node()
+    g = _gaze(5.0)
+    worst = 0.0
+    for i in range(150):
+        off = 15.0 if i < 30 else 3.0 + 3.0 * abs(math.sin(i / 11.0))
+        T = _camera_facing(g, 210.0, off)
+        node.handle("arm/state", _arm_state(i, T), now_ns=0)
+        fit = _fit(i, T, g)
+        if i >= 30:  # the sclera centre moved to the mirror solution's projected eyeball centre
+            inv = invert(T)
+            c = inv[:3, :3] @ (BALL + DEPTH * g) + inv[:3, 3]
+            wrong = c - DEPTH * mirror_normal(c, inv[:3, :3] @ g)
+            fit = _fit(i, T, g, sclera_px=CAM.project(wrong)[0])
+        pose = _eye(node, fit)
+        if i >= 30:
+            worst = max(worst, _error_deg(pose, T, g))
+    assert worst < 0.5
+
+
+def test_a_bad_arm_state_is_rejected_and_counted_and_the_frame_still_gets_a_pose() -> None:
+    node = _node()
+    T = _camera_facing(_gaze(10.0), 210.0, 10.0)
+    good = _arm_state(0, T)
+    bad_q = good.camera.orientation.__class__(x=0.0, y=0.0, z=0.0, w=0.5)  # not a unit quaternion
+    bad = ArmState(header=good.header, mode="tracking", tcp=good.tcp,
+                   camera=good.camera.__class__(position=good.camera.position, orientation=bad_q), connected=True)
+    assert node.handle("arm/state", bad, now_ns=0) == []
+    assert node.counters["rejected.bad_arm_state"] == 1
+    pose = _eye(node, _fit(0, T, _gaze(10.0)))
+    assert pose.tracked  # without the camera's pose: the camera's own frame
+    # the camera's pose arrives: the history restarts in the base frame, once
+    node.handle("arm/state", _arm_state(1, T), now_ns=0)
+    assert _eye(node, _fit(1, T, _gaze(10.0))).tracked
+    assert node.counters["world_changed"] == 1
+    # reports out of stamp order are dropped, not interpolated
+    node.handle("arm/state", _arm_state(0, T), now_ns=0)
+    assert [s for s, _ in node._cameras] == [T0_NS + FRAME_NS]
