@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "track": ("irisnav.track", "main", "track the iris in a video: one JSON line per frame"),
     "annotate": ("irisnav.annotate", "main", "annotate real eye images (limbus, iris and eye boxes) with overlays"),
     "eval": ("irisnav.evaluate", "main", "the paper's accuracy tables on rendered protocols"),
-    "bench": ("irisnav.bench", "main", "benchmarks: transport, pipeline, arm"),
+    "bench": ("irisnav.bench", "main", "benchmarks: transport, pipeline, arm, closedloop"),
     "train-detector": ("irisnav.training.cli", "main", "train, evaluate and export the YOLO detector"),
     "status": ("irisnav.status", "main", "which services are alive, their rates; stop the arm from anywhere"),
     "deploy": ("irisnav.deploy", "main", "show a multi-machine graph's services and their command lines"),

@@ -1,4 +1,5 @@
-"""``irisnav bench {transport,pipeline,arm,recorder,faults,soak}``: commands that print figures (and --json OUT)."""
+"""``irisnav bench {transport,pipeline,arm,closedloop,recorder,faults,soak}``: commands that print figures
+(and --json OUT)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ BENCHES = {
     "transport": "irisnav.bench.transport",
     "pipeline": "irisnav.bench.pipeline",
     "arm": "irisnav.bench.arm",
+    "closedloop": "irisnav.bench.closedloop",
     "recorder": "irisnav.bench.recorder",
     "faults": "irisnav.bench.faults",
     "soak": "irisnav.bench.soak",
