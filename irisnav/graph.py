@@ -15,6 +15,7 @@ launcher starts a Zenoh router on ``router``, then each ``[[process]]`` as a pee
     name = "capture"                    # liveliness: irisnav/<cell>/alive/<name>
     args = ["-m", "services.capture", "--source", "synthetic:paper1080", "--rate", "30"]
     restart = "on-failure"              # or "never"
+    nice = 10                           # optional: run it at a lower CPU priority (a renderer, a recorder)
 
 Several machines (``deploy/or.toml``; systemd runs each service through ``python -m irisnav.deploy exec``): each
 service is a Zenoh client of the router over mutual TLS, with its machine's Zenoh config, its own certificate and
@@ -55,7 +56,7 @@ Layout = Literal["one machine", "machines"]
 
 #: keys only a one-machine graph has (top level; of a [[process]]), and only a graph of several machines
 ONE_MACHINE_KEYS = frozenset({"startup_timeout_s", "process"})
-PROCESS_KEYS = frozenset({"restart", "alive", "env"})
+PROCESS_KEYS = frozenset({"restart", "alive", "env", "nice"})
 MACHINES_KEYS = frozenset({"router_listen", "tls_dir", "settings", "base_dir", "machine"})
 SERVICE_KEYS = frozenset({"identity", "zenoh_config", "router"})
 
@@ -73,6 +74,9 @@ class ServiceSpec(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     alive: bool = True
     #: environment variables to add
     env: dict[str, str] = msgspec.field(default_factory=dict)
+    #: scheduling niceness added to the launcher's (0-19): a test rig that shares the machine (the synthetic
+    #: camera's renderer, a recorder) yields the CPU to the pipeline's stages
+    nice: int = 0
     # a [[machine.service]]:
     #: the certificate identity (CN) it presents; default: its name
     identity: str = ""
@@ -217,6 +221,9 @@ def check_graph(graph: Graph, layout: Layout) -> None:
         names = [s.name for s in graph.process]
         if len(set(names)) != len(names):
             raise ValueError(f"process names must be unique, got {names}")
+        for s in graph.process:
+            if not 0 <= s.nice <= 19:
+                raise ValueError(f"process {s.name!r}: nice = {s.nice} is outside 0..19")
         return
     services = [s for m in graph.machine for s in m.service]
     names = [s.name for s in services]

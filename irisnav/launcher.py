@@ -74,8 +74,9 @@ class Supervisor:
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.log_dir / f"{child.spec.name}.log", "ab")  # noqa: SIM115 - owned by the child
+        nice = child.spec.nice
         child.proc = subprocess.Popen(child.argv, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
-                                      start_new_session=True)
+                                      start_new_session=True, preexec_fn=(lambda: os.nice(nice)) if nice else None)
         child.started = time.monotonic()
         child.launched = True
         log.info("started %s (pid %d)", child.spec.name, child.proc.pid)

@@ -3,12 +3,14 @@ the line or the key."""
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 import pytest
 
 from irisnav.graph import load_graph
+from irisnav.launcher import Child, Supervisor
 from services.common.errors import BadInput
 from services.common.settings import load_toml
 
@@ -52,6 +54,7 @@ def test_each_tool_names_the_layout_it_runs(tmp_path: Path) -> None:
     ('[[process]]\nname = "a"\nargs = "x"\n', r"Expected `array`, got `str` - at `\$\.process\[0\]\.args`"),
     ('[[process]]\nname = "a"\nargs = []\n[[process]]\nname = "a"\nargs = []\n', "process names must be unique"),
     ('cell = "or/1"\n', "cell name 'or/1'"),
+    ('[[process]]\nname = "a"\nargs = []\nnice = 25\n', r"process 'a': nice = 25 is outside 0\.\.19"),
 ])
 def test_bad_graphs_name_the_file_and_the_key(tmp_path: Path, text: str, reason: str) -> None:
     f = tmp_path / "g.toml"
@@ -68,3 +71,16 @@ def test_a_toml_syntax_error_names_the_file_and_the_line(tmp_path: Path) -> None
         load_toml(f, "graph file")
     with pytest.raises(BadInput, match=r"config file .*nope\.toml does not exist"):
         load_toml(tmp_path / "nope.toml", "config file")
+
+
+def test_a_process_with_nice_runs_at_that_lower_priority(tmp_path: Path) -> None:
+    f = tmp_path / "g.toml"
+    f.write_text('router = "tcp/127.0.0.1:1"\n[[process]]\nname = "rig"\nalive = false\nnice = 7\n'
+                 'args = ["-c", "import os, time; print(os.nice(0), flush=True)"]\n')
+    graph = load_graph(f)
+    assert graph.process[0].nice == 7
+    sup = Supervisor(graph, tmp_path / "logs")
+    child = Child(graph.process[0], [sys.executable, *graph.process[0].args])
+    sup._spawn(child)
+    assert child.proc is not None and child.proc.wait(timeout=20) == 0
+    assert int((tmp_path / "logs" / "rig.log").read_text().split()[-1]) == os.nice(0) + 7

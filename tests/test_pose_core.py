@@ -519,7 +519,10 @@ def test_ambiguity_history_expires() -> None:
     assert (ch.rule, ch.index) == ("sclera", truth_i) and isinstance(state, AmbiguityState)
     ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.1, AmbiguityParams())
     assert (ch.rule, ch.index) == ("continuity", truth_i)
-    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.6, AmbiguityParams())  # > timeout_s
+    # past timeout_s the tracks' history is gone, but the tracked eyeball centre outlives it (memory_s: a blink)
+    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.6, AmbiguityParams())
+    assert (ch.rule, ch.index) == ("none", truth_i) and ch.margin > 0.0
+    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 6.0, AmbiguityParams())  # > memory_s too
     assert (ch.rule, ch.index, ch.margin) == ("none", 0, 0.0)
 
 

@@ -262,3 +262,18 @@ def test_a_bad_arm_state_is_rejected_and_counted_and_the_frame_still_gets_a_pose
     # reports out of stamp order are dropped, not interpolated
     node.handle("arm/state", _arm_state(0, T), now_ns=0)
     assert [s for s, _ in node._cameras] == [T0_NS + FRAME_NS]
+
+
+def test_an_outlying_sample_is_left_out_until_they_keep_coming() -> None:
+    p = EyeballParams(process_mm2_s=0.0)
+    ball = Eyeball(np.zeros(3), 0.01, 0.0)
+    far = Eyeball(np.array([5.0, 0.0, 0.0]), 0.01, 0.0)  # a lid over the limbus, a mis-fit
+    out = update_eyeball(ball, far, 0.1, p)
+    assert out is not None and np.allclose(out.center, 0.0) and out.outliers == 1
+    for k in range(2, p.outlier_reset):
+        out = update_eyeball(out, far, 0.1 * k, p)
+        assert out is not None and np.allclose(out.center, 0.0) and out.outliers == k
+    out = update_eyeball(out, far, 1.0, p)  # outlier_reset in a row: the tracked centre was the wrong one
+    assert out is not None and np.allclose(out.center, far.center) and out.outliers == 0
+    near = update_eyeball(ball, Eyeball(np.array([0.1, 0.0, 0.0]), 0.01, 0.0), 0.1, p)
+    assert near is not None and near.center[0] == pytest.approx(0.05) and near.outliers == 0

@@ -282,11 +282,17 @@ def test_jump_lowers_confidence_and_resets_the_filter() -> None:
     n = gaze(10.0, 20.0)
     for seq in range(3):
         steady = one_eye(node, fit_for(seq, EYEBALL, n))
+    assert steady.confidence > 0.8
+    # a 12 mm jump: its confidence falls below min_confidence, so the frame is lost rather than followed
     jumped = one_eye(node, fit_for(3, EYEBALL + np.array([12.0, 0.0, 0.0]), n))
-    assert jumped.tracked and jumped.center_mm is not None
-    assert np.linalg.norm(np.array(jumped.center_mm) - (EYEBALL + [12.0, 0.0, 0.0] + DEPTH * n)) < 1e-6
-    assert jumped.confidence < 0.01 < 0.8 < steady.confidence
+    assert not jumped.tracked and jumped.iris is not None and node.counters["untracked.low_confidence"] == 1
     assert node.counters["filter_reset"] == 2  # first frame and the jump
+    # the next frame agrees with the new place: tracked again, exactly there, at half the confidence while the
+    # tracked eyeball centre (12 mm away) disagrees with it
+    after = one_eye(node, fit_for(4, EYEBALL + np.array([12.0, 0.0, 0.0]), n))
+    assert after.tracked and after.center_mm is not None and 0.4 < after.confidence < 0.5
+    assert node.counters["gaze.disagree"] == 2  # the jumped frame and this one
+    assert np.linalg.norm(np.array(after.center_mm) - (EYEBALL + [12.0, 0.0, 0.0] + DEPTH * n)) < 1e-6
 
 
 def test_config_validation_names_the_field() -> None:

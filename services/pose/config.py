@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
 from typing import Literal
 
 import msgspec
 
 from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.common.settings import check_number, check_numbers
 from services.pose.core import AmbiguityParams, EyeballParams, FilterParams
 
 
@@ -45,6 +44,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       the centre's variance and ``iris_center_sigma_mm``), when they agree within ``gaze_gate_sigmas`` combined
       sigmas plus ``gaze_gate_floor_deg`` (see ``core.fuse_gaze``); the pose reports the result's expected
       error as ``gaze_sigma_deg``; a disagreement halves the confidence.
+    - ``min_confidence``: a pose less sure than this (fit x ambiguity x consistency x gaze agreement) is published
+      untracked (``untracked.low_confidence``): lost is better than wrong.
     - ``undistort``: map the ellipse and sclera centre through the calibration's distortion first
       (turn off if the fit stage already publishes undistorted pixels).
     - ``min_minor_px`` / ``max_tilt_deg`` / ``max_outside_px``: input sanity limits: smallest usable
@@ -70,12 +71,13 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     filter_reset_jump_mm: float = 5.0
     filter_reset_jump_deg: float = 20.0
     consistency_mm: float = 2.0
+    min_confidence: float = 0.1
     camera_pose_max_gap_ms: float = 100.0
     eyeball_update_apart_mm: float = 2.0
     eyeball_process_mm2_s: float = 0.005
     gaze_fusion: bool = True
     ellipse_axis_sigma_px: float = 0.2
-    ellipse_axis_floor_px: float = 0.05
+    ellipse_axis_floor_px: float = 0.2
     iris_center_sigma_mm: float = 0.05
     gaze_gate_sigmas: float = 4.0
     gaze_gate_floor_deg: float = 1.0
@@ -96,17 +98,17 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             "ellipse_axis_floor_px",
             "iris_center_sigma_mm", "gaze_gate_sigmas",
         )
-        for name in positive:
-            _check(name, getattr(self, name), lambda v: v > 0, "must be positive")
-        for name in ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",
-                     "eyeball_update_apart_mm", "eyeball_process_mm2_s", "gaze_gate_floor_deg"):
-            _check(name, getattr(self, name), lambda v: v >= 0, "must be >= 0")
-        _check("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
-               f"must exceed iris_radius_mm={self.iris_radius_mm}")
-        _check("max_tilt_deg", self.max_tilt_deg, lambda v: 0 < v < 90, "must be in (0, 90)")
-        _check("sclera_sigma_frac", self.sclera_sigma_frac, lambda v: v > 0, "must be positive")
-        _check("ambiguity_evidence_clip", self.ambiguity_evidence_clip, lambda v: v > 0, "must be positive")
-        _check("ambiguity_memory", self.ambiguity_memory, lambda v: 0 < v <= 1, "must be in (0, 1]")
+        check_numbers(self, positive, lambda v: v > 0, "{name}: {value!r} must be positive")
+        check_numbers(self, ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",
+                             "eyeball_update_apart_mm", "eyeball_process_mm2_s", "gaze_gate_floor_deg"),
+                      lambda v: v >= 0, "{name}: {value!r} must be >= 0")
+        check_number("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
+                     f"{{name}}: {{value!r}} must exceed iris_radius_mm={self.iris_radius_mm}")
+        check_number("max_tilt_deg", self.max_tilt_deg, lambda v: 0 < v < 90, "{name}: {value!r} must be in (0, 90)")
+        check_numbers(self, ("sclera_sigma_frac", "ambiguity_evidence_clip"), lambda v: v > 0,
+                      "{name}: {value!r} must be positive")
+        check_number("ambiguity_memory", self.ambiguity_memory, lambda v: 0 < v <= 1,
+                     "{name}: {value!r} must be in (0, 1]")
 
     def ambiguity_params(self) -> AmbiguityParams:
         return AmbiguityParams(
@@ -135,8 +137,3 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             reset_jump_mm=self.filter_reset_jump_mm,
             reset_jump_deg=self.filter_reset_jump_deg,
         )
-
-
-def _check(name: str, value: float, ok: Callable[[float], bool], what: str) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and ok(value)):
-        raise ValueError(f"{name}: {value!r} {what}")

@@ -260,36 +260,52 @@ class EyeballParams:
     :func:`normal_sigma` and :func:`axis_sigma_px`);
     ``center_sigma_mm``: the iris centre's error across the line of sight; ``gate_sigmas``: the normal and the
     direction from the tracked centre are fused only when they agree within this many combined sigmas (plus
-    ``gate_floor_deg``), else the normal alone is used and the confidence says so."""
+    ``gate_floor_deg``), else the normal alone is used and the confidence says so; ``outlier_sigmas`` /
+    ``outlier_floor_mm``: a sample that far from the tracked centre is left out, unless ``outlier_reset`` in a row
+    are (then the tracked centre was wrong and the sample starts it anew); ``memory_s``: the centre outlives
+    the ambiguity's own history (a blink, an instrument across the eye) by this long, then is forgotten."""
 
     process_mm2_s: float = 0.005
     axis_sigma_px: float = 0.2
-    axis_floor_px: float = 0.05
+    axis_floor_px: float = 0.2
     center_sigma_mm: float = 0.05
     gate_sigmas: float = 4.0
     gate_floor_deg: float = 1.0
+    outlier_sigmas: float = 4.0
+    outlier_floor_mm: float = 1.0
+    outlier_reset: int = 5
+    memory_s: float = 5.0
 
 
 @dataclass(frozen=True)
 class Eyeball:
-    """An eyeball centre in the world frame (mm), its variance (mm^2) and when it was last updated (s)."""
+    """An eyeball centre in the world frame (mm), its variance (mm^2), when it was last updated (s), and how many
+    samples in a row it has left out as outliers."""
 
     center: FloatArray
     var: float
     t_s: float
+    outliers: int = 0
 
     def at(self, t_s: float, p: EyeballParams) -> Eyeball:
         """The centre as expected at ``t_s``: where it was, its variance grown by the process noise."""
-        return Eyeball(self.center, self.var + p.process_mm2_s * max(0.0, t_s - self.t_s), t_s)
+        return Eyeball(self.center, self.var + p.process_mm2_s * max(0.0, t_s - self.t_s), t_s, self.outliers)
 
 
 def update_eyeball(ball: Eyeball | None, sample: Eyeball | None, t_s: float, p: EyeballParams) -> Eyeball | None:
-    """Fold a sample into the tracked centre (a Kalman update of a point that stays put, up to process noise)."""
+    """Fold a sample into the tracked centre (a Kalman update of a point that stays put, up to process noise); a
+    sample farther than ``outlier_sigmas`` combined sigmas plus ``outlier_floor_mm`` from it (a mis-fit, a lid
+    over the limbus) is left out."""
     if sample is None:
         return ball
     if ball is None:
         return sample
     prior = ball.at(t_s, p)
+    if float(np.linalg.norm(sample.center - prior.center)) > \
+            p.outlier_sigmas * math.sqrt(prior.var + sample.var) + p.outlier_floor_mm:
+        if prior.outliers + 1 >= p.outlier_reset:  # they keep disagreeing: the tracked centre was the wrong one
+            return sample
+        return Eyeball(prior.center, prior.var, t_s, prior.outliers + 1)
     gain = prior.var / (prior.var + sample.var)
     return Eyeball(prior.center + gain * (sample.center - prior.center), (1.0 - gain) * prior.var, t_s)
 
@@ -557,8 +573,8 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
             rates = (r0, r1)
         else:
             rates = (state.rates[order[0]], state.rates[order[1]])
-        if state.eyeball is not None:
-            ball = state.eyeball.at(t_s, p.ball)
+    if state is not None and state.eyeball is not None and abs(t_s - state.eyeball.t_s) <= p.ball.memory_s:
+        ball = state.eyeball.at(t_s, p.ball)  # it outlives the tracks' history: the eyeball stays put
     still = 0.0  # evidence from the eyeball centre staying where it was
     if ball is not None:
         e0, e1 = (float(np.sum((e - ball.center) ** 2)) for e in eyeballs)
