@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import msgspec
 
-from schemas.base import Message, check_name, check_text, register
+from schemas.base import Message, check_finite, check_name, check_text, check_unit, register
 
 
 class Vector3(msgspec.Struct, frozen=True):
@@ -31,12 +30,8 @@ class Pose(msgspec.Struct, frozen=True):
 
     def validate(self) -> None:
         p, q = self.position, self.orientation
-        vals = (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
-        if not all(math.isfinite(v) for v in vals):
-            raise ValueError("pose has a non-finite value")
-        n = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
-        if abs(n - 1.0) > 1e-3:
-            raise ValueError(f"pose orientation is not a unit quaternion (norm {n:.6f})")
+        check_finite("pose", p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+        check_unit("pose orientation", (q.x, q.y, q.z, q.w), "quaternion")
 
 
 @register

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import msgspec
@@ -99,6 +100,20 @@ def check_name(what: str, value: str, allow_empty: bool = False) -> None:
     if not value and not allow_empty:
         raise ValueError(f"{what} is empty")
     check_text(what, value, MAX_NAME)
+
+
+def check_finite(what: str, *values: float) -> None:
+    """Every one of ``values`` finite ("<what> has a non-finite value" otherwise)."""
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{what} has a non-finite value")
+
+
+def check_unit(what: str, values: Sequence[float], kind: str = "vector") -> None:
+    """``values`` finite (:func:`check_finite`) and of length 1 within 1e-3 ("<what> is not a unit <kind>")."""
+    check_finite(what, *values)
+    n = math.sqrt(sum(v * v for v in values))
+    if abs(n - 1.0) > 1e-3:
+        raise ValueError(f"{what} is not a unit {kind} (norm {n:.6f})")
 
 
 def check_values(obj: Any, where: str = "$", depth: int = 0) -> None:

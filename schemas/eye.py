@@ -5,18 +5,10 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from schemas.base import Message, register
+from schemas.base import Message, check_finite, check_unit, register
 from schemas.vision import EllipseMsg
 
 Vec3 = tuple[float, float, float]
-
-
-def check_unit(name: str, v: Vec3) -> None:
-    if not all(math.isfinite(x) for x in v):
-        raise ValueError(f"{name} has a non-finite value")
-    n = math.sqrt(sum(x * x for x in v))
-    if abs(n - 1.0) > 1e-3:
-        raise ValueError(f"{name} is not a unit vector (norm {n:.6f})")
 
 
 @register
@@ -44,16 +36,15 @@ class EyePose(Message, frozen=True, kw_only=True):
         if self.tracked and (self.center_mm is None or self.normal is None):
             raise ValueError("tracked eye pose needs center_mm and normal")
         if self.center_mm is not None:
-            if not all(math.isfinite(x) for x in self.center_mm):
-                raise ValueError("center_mm has a non-finite value")
+            check_finite("center_mm", *self.center_mm)
             if self.center_mm[2] <= 0:
                 raise ValueError(f"center_mm z={self.center_mm[2]} is not in front of the camera")
         if self.normal is not None:
             check_unit("normal", self.normal)
-        if self.eyeball_center_mm is not None and not all(math.isfinite(x) for x in self.eyeball_center_mm):
-            raise ValueError("eyeball_center_mm has a non-finite value")
-        if self.sclera_center_px is not None and not all(math.isfinite(x) for x in self.sclera_center_px):
-            raise ValueError("sclera_center_px has a non-finite value")
+        if self.eyeball_center_mm is not None:
+            check_finite("eyeball_center_mm", *self.eyeball_center_mm)
+        if self.sclera_center_px is not None:
+            check_finite("sclera_center_px", *self.sclera_center_px)
         if self.iris is not None:
             self.iris.validate()
         if not (math.isfinite(self.confidence) and 0.0 <= self.confidence <= 1.0):
@@ -76,7 +67,6 @@ class EyeTruth(Message, frozen=True, kw_only=True):
     def validate(self) -> None:
         self.iris.validate()
         check_unit("normal", self.normal)
-        if not all(math.isfinite(x) for x in (*self.iris_center_px, *self.center_mm, *self.eyeball_center_mm)):
-            raise ValueError("truth has a non-finite value")
+        check_finite("truth", *self.iris_center_px, *self.center_mm, *self.eyeball_center_mm)
         if not (math.isfinite(self.iris_radius_mm) and self.iris_radius_mm > 0):
             raise ValueError(f"iris_radius_mm {self.iris_radius_mm} must be positive")

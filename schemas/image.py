@@ -3,12 +3,11 @@ CameraCalibration)."""
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import msgspec
 
-from schemas.base import Message, check_name, register
+from schemas.base import Message, check_finite, check_name, register
 
 PixelEncoding = Literal["bgr8", "mono8"]
 CHANNELS: dict[str, int] = {"bgr8": 3, "mono8": 1}
@@ -78,7 +77,6 @@ class CameraCalibration(Message, frozen=True, kw_only=True):
             raise ValueError(f"P has {len(self.P)} values, expected 12 (or none)")
         if len(self.D) > MAX_DISTORTION:
             raise ValueError(f"D has {len(self.D)} values (at most {MAX_DISTORTION})")
-        if not all(math.isfinite(v) for v in (*self.K, *self.D, *self.R, *self.P)):
-            raise ValueError("calibration has a non-finite value")
+        check_finite("calibration", *self.K, *self.D, *self.R, *self.P)
         if self.K[0] <= 0 or self.K[4] <= 0:
             raise ValueError(f"focal lengths fx={self.K[0]}, fy={self.K[4]} must be positive")

@@ -2,21 +2,15 @@
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import msgspec
 
-from schemas.base import Message, check_name, register
+from schemas.base import Message, check_finite, check_name, register
 from schemas.image import CHANNELS, PixelEncoding, check_size
 
 #: the most boxes one Regions message may carry (the detector keeps at most max_detections, default 100)
 MAX_BOXES = 300
-
-
-def _finite(name: str, *values: float) -> None:
-    if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{name} has a non-finite value")
 
 
 class Box(msgspec.Struct, frozen=True):
@@ -32,7 +26,7 @@ class Box(msgspec.Struct, frozen=True):
 
     def validate(self) -> None:
         check_name("box label", self.label)
-        _finite(f"box {self.label}", self.score, self.x0, self.y0, self.x1, self.y1)
+        check_finite(f"box {self.label}", self.score, self.x0, self.y0, self.x1, self.y1)
         if not (self.x1 > self.x0 and self.y1 > self.y0):
             raise ValueError(f"box {self.label} is empty: ({self.x0}, {self.y0})-({self.x1}, {self.y1})")
         if not 0.0 <= self.score <= 1.0:
@@ -90,7 +84,7 @@ class EllipseMsg(msgspec.Struct, frozen=True):
     angle_deg: float
 
     def validate(self) -> None:
-        _finite("ellipse", self.cx, self.cy, self.a, self.b, self.angle_deg)
+        check_finite("ellipse", self.cx, self.cy, self.a, self.b, self.angle_deg)
         if not (self.a >= self.b > 0):
             raise ValueError(f"ellipse semi-axes a={self.a}, b={self.b} must satisfy a >= b > 0")
         if not 0.0 <= self.angle_deg < 180.0:
@@ -117,8 +111,8 @@ class IrisFit(Message, frozen=True, kw_only=True):
         if self.iris is not None:
             self.iris.validate()
         if self.sclera_center_px is not None:
-            _finite("sclera_center_px", *self.sclera_center_px)
-        _finite("fit quality", self.residual_px, self.confidence)
+            check_finite("sclera_center_px", *self.sclera_center_px)
+        check_finite("fit quality", self.residual_px, self.confidence)
         check_name("fit reason", self.reason, allow_empty=True)
         if not 0.0 <= self.confidence <= 1.0:
             raise ValueError(f"confidence {self.confidence} is outside [0, 1]")

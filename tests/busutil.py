@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import zenoh
 
+from irisnav.tools.procs import endpoint, free_port, spawn
 from schemas import DecodeError, Message, decode_any, encode
 from services.common.bus import zenoh_config
+from services.common.topics import Keys
 
 
 class Collector:
@@ -70,3 +74,21 @@ def wait_alive(s: zenoh.Session, key: str, timeout_s: float = 20.0) -> None:
                 return
         time.sleep(0.05)
     raise AssertionError(f"{key} not alive after {timeout_s} s")
+
+
+@contextmanager
+def arm_service(procs: list[subprocess.Popen[bytes]], log: Path,
+                keys: Keys) -> Iterator[tuple[zenoh.Session, Collector]]:
+    """Start the arm service (sim backend, health every 0.2 s) on a free loopback port, added to ``procs`` (the
+    fixture that stops it), and yield a session connected to it with a Collector of its ``state`` and ``health``,
+    once it is alive and three states have arrived."""
+    port = free_port()
+    procs.append(spawn(["-m", "services.arm", "--backend", "sim", "--listen", endpoint(port),
+                        "--health-period", "0.2"], log))
+    col = Collector()
+    with session(connect=[endpoint(port)]) as s:
+        wait_alive(s, keys.alive("arm"))
+        s.declare_subscriber(keys.topic("arm/state"), col.callback("state"))
+        s.declare_subscriber(keys.health("arm"), col.callback("health"))
+        col.wait("state", lambda m: len(m) >= 3)
+        yield s, col

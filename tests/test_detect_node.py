@@ -16,6 +16,7 @@ from schemas import CameraCalibration, CompressedImage, Header, RawImage, Region
 from services.detect.config import SHIPPED_MODEL, DetectConfig
 from services.detect.core import Detection, Detector
 from services.detect.node import DetectNode
+from tests.nodeutil import only_message
 from tests.test_detect_onnx import const_model, yolov8_output
 
 HEADER = Header(seq=7, stamp_ns=123, frame_id="cam0")
@@ -54,11 +55,7 @@ def raw(img: NDArray[np.uint8]) -> RawImage:
 
 
 def only_regions(out: Sequence[tuple[str, object]]) -> Regions:
-    assert len(out) == 1 and out[0][0] == "regions"
-    msg = out[0][1]
-    assert isinstance(msg, Regions)
-    msg.validate()
-    return msg
+    return only_message(out, "regions", Regions)
 
 
 def test_raw_frame_gives_consistent_boxes_and_the_crop_pixels() -> None:

@@ -8,10 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from irisnav.tools.procs import endpoint, free_port, spawn
 from schemas import ArmEnable, ArmState, EyePose, Header
 from services.common.topics import Keys
-from tests.busutil import Collector, put, session, wait_alive
+from tests.busutil import arm_service, put
 
 KEYS = Keys()
 
@@ -38,16 +37,7 @@ def _stream_eyes(s, seconds: float, seq0: int = 0) -> int:  # type: ignore[no-un
 
 
 def test_arm_process_is_bounded_by_enable_speed_staleness_and_estop(tmp_path: Path, procs: list) -> None:
-    port = free_port()
-    procs.append(spawn(["-m", "services.arm", "--backend", "sim", "--listen", endpoint(port),
-                        "--health-period", "0.2"], tmp_path / "arm.log"))
-    col = Collector()
-    with session(connect=[endpoint(port)]) as s:
-        wait_alive(s, KEYS.alive("arm"))
-        s.declare_subscriber(KEYS.topic("arm/state"), col.callback("state"))
-        s.declare_subscriber(KEYS.health("arm"), col.callback("health"))
-        col.wait("state", lambda m: len(m) >= 3)
-
+    with arm_service(procs, tmp_path / "arm.log", KEYS) as (s, col):
         # 1. poses but no enable, plus garbage on every input: the arm must not move
         s.put(KEYS.topic("arm/enable"), b"\xff\x00junk", encoding="application/msgpack;irisnav.ArmEnable/1")
         s.put(KEYS.topic("eye"), b"\x00", encoding="application/msgpack;irisnav.EyePose/1")

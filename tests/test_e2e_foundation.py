@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from irisnav.tools.procs import endpoint, free_port, read_jsonl, spawn, wait_for_lines
+from irisnav.tools.procs import child_processes, endpoint, free_port, read_jsonl, spawn, wait_for_lines
 from schemas import CameraCalibration, EyePose, Header, Health, IrisFit
 from services.common.topics import Keys
 from tests.busutil import Collector, put, session, wait_alive
@@ -152,12 +152,12 @@ def test_launcher_starts_restarts_and_stops_a_graph(tmp_path: Path, procs: list)
         wait_alive(s, keys.alive("capture"), 30)
         wait_alive(s, keys.alive("pose"), 30)
         assert wait_for_text(tmp_path / "up.log", "graph up", 30)
-        pids = _child_pids(up.pid)
-        pose_pid = next(p for p, cmd in pids.items() if "services.pose" in cmd)
+        pids = child_processes(up.pid)
+        pose_pid = next(p for p, argv in pids.items() if "services.pose" in argv)
         os.kill(pose_pid, signal.SIGKILL)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
-            new = [p for p, cmd in _child_pids(up.pid).items() if "services.pose" in cmd and p != pose_pid]
+            new = [p for p, argv in child_processes(up.pid).items() if "services.pose" in argv and p != pose_pid]
             if new:
                 break
             time.sleep(0.1)
@@ -165,7 +165,7 @@ def test_launcher_starts_restarts_and_stops_a_graph(tmp_path: Path, procs: list)
         wait_alive(s, keys.alive("pose"), 30)
     up.send_signal(signal.SIGTERM)
     assert up.wait(timeout=30) == 0
-    assert not _child_pids(up.pid), "every child is stopped"
+    assert not child_processes(up.pid), "every child is stopped"
     log = (tmp_path / "up.log").read_text()
     assert "pose crashed" in log and "graph up" in log
 
@@ -177,18 +177,3 @@ def wait_for_text(path: Path, text: str, timeout_s: float) -> bool:
             return True
         time.sleep(0.05)
     return False
-
-
-def _child_pids(ppid: int) -> dict[int, str]:
-    out: dict[int, str] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == ppid and "zombie" not in stat and " Z " not in stat:
-            out[int(d.name)] = cmd
-    return out

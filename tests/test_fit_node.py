@@ -16,6 +16,7 @@ from schemas.image import RawImage
 from services.fit.config import FitConfig
 from services.fit.node import FitNode
 from services.sim.scenes import get_scene
+from tests.nodeutil import only_message
 from tests.test_fit_core import Shot, shots
 
 HEADER = Header(seq=42, stamp_ns=1_700_000_000_000, frame_id="cam0")
@@ -42,11 +43,7 @@ def regions(s: Shot, *, boxes: tuple[Box, ...] | None = None, crop: Crop | None 
 
 
 def only_fit(out: Sequence[tuple[str, object]]) -> IrisFit:
-    assert len(out) == 1 and out[0][0] == "iris"
-    msg = out[0][1]
-    assert isinstance(msg, IrisFit)
-    msg.validate()
-    return msg
+    return only_message(out, "iris", IrisFit)
 
 
 def iris_error(msg: IrisFit, s: Shot) -> float:

@@ -23,7 +23,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from irisnav.tools.procs import endpoint, free_port, spawn
 from schemas import (
     ArmEnable,
     ArmState,
@@ -47,7 +46,7 @@ from services.arm.sim import HOME_Q, forward_kinematics
 from services.common.bus import Received, decode_for_topic
 from services.common.images import frame_to_jpeg, image_to_array
 from services.common.topics import TOPIC_TYPES, Keys
-from tests.busutil import Collector, session, wait_alive
+from tests.busutil import arm_service
 from tests.golden.make_golden import HEADER, samples
 
 N = 10_000
@@ -319,16 +318,8 @@ def _burst(n: int, seed: int = 7) -> list[tuple[str, bytes, str]]:
 
 
 def test_the_arm_process_survives_fuzzed_bytes_and_does_not_move(tmp_path: Path, procs: list) -> None:
-    port = free_port()
     keys = Keys()
-    procs.append(spawn(["-m", "services.arm", "--backend", "sim", "--listen", endpoint(port),
-                        "--health-period", "0.2"], tmp_path / "arm.log"))
-    col = Collector()
-    with session(connect=[endpoint(port)]) as s:
-        wait_alive(s, keys.alive("arm"))
-        s.declare_subscriber(keys.topic("arm/state"), col.callback("state"))
-        s.declare_subscriber(keys.health("arm"), col.callback("health"))
-        col.wait("state", lambda m: len(m) >= 3)
+    with arm_service(procs, tmp_path / "arm.log", keys) as (s, col):
         for topic, payload, enc in _burst(1000):
             s.put(keys.topic(topic), payload, encoding=enc)
             time.sleep(0.0005)

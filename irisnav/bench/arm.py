@@ -73,6 +73,15 @@ def closed_loop_processes(scenario: str, *, loop: bool = False, model: str | Non
     return procs
 
 
+def add_closed_loop_args(p: argparse.ArgumentParser) -> None:
+    """The options that go to :func:`closed_loop_processes`: ``--model``, ``--arm-set`` and ``--pose-set``."""
+    p.add_argument("--model", default=None, help="a YOLO .onnx instead of the shipped one")
+    p.add_argument("--arm-set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"an arm setting, after {' '.join(ARM_SETTINGS)} (repeatable)")
+    p.add_argument("--pose-set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"a pose setting, after {' '.join(POSE_SETTINGS)} (repeatable)")
+
+
 @dataclass
 class LoopRecording:
     """What a closed-loop run published: truth and eye poses by frame, arm states in order, last health."""
@@ -84,19 +93,25 @@ class LoopRecording:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
+        rx_ns, now_s = time.time_ns(), time.monotonic()
         try:
             msg: Message = decode_any(sample.payload.to_bytes(), str(sample.encoding))
         except DecodeError:
             return
         with self.lock:
-            if isinstance(msg, EyeTruth):
-                self.truth[msg.header.seq] = msg
-            elif isinstance(msg, EyePose):
-                self.eyes[msg.header.seq] = msg
-            elif isinstance(msg, ArmState):
-                self.arm.append(msg)
-            elif isinstance(msg, Health):
-                self.health[msg.service] = msg
+            self.keep(msg, rx_ns, now_s)
+
+    def keep(self, msg: Message, rx_ns: int, now_s: float) -> None:
+        """File one decoded message that arrived at ``rx_ns`` (wall clock) / ``now_s`` (monotonic); the lock is
+        held."""
+        if isinstance(msg, EyeTruth):
+            self.truth[msg.header.seq] = msg
+        elif isinstance(msg, EyePose):
+            self.eyes[msg.header.seq] = msg
+        elif isinstance(msg, ArmState):
+            self.arm.append(msg)
+        elif isinstance(msg, Health):
+            self.health[msg.service] = msg
 
     def arm_enabled(self) -> bool:
         with self.lock:
@@ -121,6 +136,38 @@ def enable_arm(session: zenoh.Session, keys: Keys, is_enabled: Callable[[], bool
     return is_enabled()
 
 
+def record_closed_loop(session: zenoh.Session, sup: Supervisor, rec: LoopRecording, topics: Sequence[str], *,
+                       limit_s: float, enable_timeout_s: float, operator: str = "bench", observer: str = OBSERVER,
+                       on_enabled: Callable[[], None] | None = None) -> None:
+    """Run ``sup``'s graph until capture exits, recording ``topics`` and every health report into ``rec`` through
+    ``session`` (declaring the ``observer`` liveliness token that capture waits for); enable the arm as
+    ``operator``, then call ``on_enabled``. RuntimeError naming the logs when the arm is not enabled within
+    ``enable_timeout_s``, the graph still runs after ``limit_s`` or it fails."""
+    keys, logs = sup.keys, sup.log_dir
+    result: list[int] = []
+    runner = threading.Thread(target=lambda: result.append(sup.run(until_exit=["capture"])), daemon=True)
+    subs = [session.declare_subscriber(keys.topic(t), rec.on_sample) for t in topics]
+    subs.append(session.declare_subscriber(keys.health_all(), rec.on_sample))
+    token = session.liveliness().declare_token(keys.alive(observer))
+    runner.start()
+    try:
+        if not enable_arm(session, keys, rec.arm_enabled, enable_timeout_s, sup.stop, operator=operator):
+            raise RuntimeError(f"the arm never reported motion enabled; logs in {logs}")
+        if on_enabled is not None:
+            on_enabled()
+        runner.join(timeout=limit_s)
+        if runner.is_alive():
+            raise RuntimeError(f"the closed loop did not finish within {limit_s:.0f} s; logs in {logs}")
+    finally:
+        sup.stop.set()
+        runner.join(timeout=60)
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+    if not result or result[0] != 0:
+        raise RuntimeError(f"the closed-loop graph failed; process logs are in {logs}")
+
+
 def run_closed_loop(scenario: str, processes: list[ProcessSpec], workdir: Path,
                     timeout_s: float | None = None) -> LoopRecording:
     """Start the closed-loop graph (``processes``, see :func:`closed_loop_processes`) on a free port, record
@@ -132,28 +179,9 @@ def run_closed_loop(scenario: str, processes: list[ProcessSpec], workdir: Path,
                   process=processes)
     sup = Supervisor(graph, workdir / "logs")
     rec = LoopRecording()
-    result: list[int] = []
-    runner = threading.Thread(target=lambda: result.append(sup.run(until_exit=["capture"])), daemon=True)
     limit = timeout_s if timeout_s is not None else 90.0 + 3.0 * sc.scene.frames / sc.scene.fps
     with zenoh.open(zenoh_config("peer", [graph.router], [])) as session:
-        subs = [session.declare_subscriber(keys.topic(t), rec.on_sample) for t in ("truth", "eye", "arm/state")]
-        subs.append(session.declare_subscriber(keys.health_all(), rec.on_sample))
-        token = session.liveliness().declare_token(keys.alive(OBSERVER))
-        runner.start()
-        try:
-            if not enable_arm(session, keys, rec.arm_enabled, 90.0, sup.stop):
-                raise RuntimeError(f"the arm never reported motion enabled; logs in {workdir / 'logs'}")
-            runner.join(timeout=limit)
-            if runner.is_alive():
-                raise RuntimeError(f"the closed loop did not finish within {limit:.0f} s; logs in {workdir / 'logs'}")
-        finally:
-            sup.stop.set()
-            runner.join(timeout=60)
-            token.undeclare()
-            for s in subs:
-                s.undeclare()
-    if not result or result[0] != 0:
-        raise RuntimeError(f"the closed-loop graph failed; process logs are in {workdir / 'logs'}")
+        record_closed_loop(session, sup, rec, ("truth", "eye", "arm/state"), limit_s=limit, enable_timeout_s=90.0)
     return rec
 
 
@@ -274,11 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=float, default=1.5, help="seconds at the end of each hold that are averaged")
     p.add_argument("--band-mm", type=float, default=1.0, help="settling band on the distance")
     p.add_argument("--band-deg", type=float, default=1.0, help="settling band on the error angle")
-    p.add_argument("--model", default=None, help="a YOLO .onnx instead of the shipped one")
-    p.add_argument("--arm-set", action="append", default=[], metavar="KEY=VALUE",
-                   help=f"an arm setting, after {' '.join(ARM_SETTINGS)} (repeatable)")
-    p.add_argument("--pose-set", action="append", default=[], metavar="KEY=VALUE",
-                   help=f"a pose setting, after {' '.join(POSE_SETTINGS)} (repeatable)")
+    add_closed_loop_args(p)
     p.add_argument("--log-dir", default=None, help="keep the processes' logs here")
     p.add_argument("--json", default=None, metavar="OUT")
     return p

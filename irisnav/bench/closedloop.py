@@ -61,16 +61,18 @@ from irisnav.bench.arm import (
     ARM_SETTINGS,
     POSE_SETTINGS,
     LoopRecording,
+    add_closed_loop_args,
     closed_loop_processes,
     distance_mm,
     enable_arm,
     error_deg,
+    record_closed_loop,
 )
 from irisnav.bench.soak import final_counters
 from irisnav.bench.stats import pct, table, write_json
 from irisnav.launcher import Graph, ProcessSpec, Supervisor
 from irisnav.tools.procs import endpoint, free_port
-from schemas import ArmState, ArmTarget, DecodeError, EyePose, EyeTruth, Health, Message, decode_any
+from schemas import ArmState, ArmTarget, EyePose, EyeTruth, Message
 from services.arm.config import ArmConfig
 from services.common.bus import zenoh_config
 from services.common.geometry import angle_between_deg
@@ -138,25 +140,16 @@ class Observed(LoopRecording):
     first_truth_s: float | None = None
     last_truth_s: float | None = None
 
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        rx_ns, now_s = time.time_ns(), time.monotonic()
-        try:
-            msg: Message = decode_any(sample.payload.to_bytes(), str(sample.encoding))
-        except DecodeError:
-            return
-        with self.lock:
-            if isinstance(msg, EyeTruth):
-                self.truth[msg.header.seq] = msg
-                self.first_truth_s = now_s if self.first_truth_s is None else self.first_truth_s
-                self.last_truth_s = now_s
-            elif isinstance(msg, EyePose):
-                self.eyes[msg.header.seq], self.eye_rx_ns[msg.header.seq] = msg, rx_ns
-            elif isinstance(msg, ArmTarget):
-                self.targets[msg.header.seq], self.target_rx_ns[msg.header.seq] = msg, rx_ns
-            elif isinstance(msg, ArmState):
-                self.arm.append(msg)
-            elif isinstance(msg, Health):
-                self.health[msg.service] = msg
+    def keep(self, msg: Message, rx_ns: int, now_s: float) -> None:
+        """:meth:`LoopRecording.keep`, then the arrival times and the arm targets."""
+        super().keep(msg, rx_ns, now_s)
+        if isinstance(msg, EyeTruth):
+            self.first_truth_s = now_s if self.first_truth_s is None else self.first_truth_s
+            self.last_truth_s = now_s
+        elif isinstance(msg, EyePose):
+            self.eye_rx_ns[msg.header.seq] = rx_ns
+        elif isinstance(msg, ArmTarget):
+            self.targets[msg.header.seq], self.target_rx_ns[msg.header.seq] = msg, rx_ns
 
 
 @dataclass(frozen=True)
@@ -278,32 +271,12 @@ def run_script(scenario_name: str, processes: list[ProcessSpec], workdir: Path,
     logs = workdir / "logs"
     sup = Supervisor(graph, logs)
     rec = Observed()
-    result: list[int] = []
-    runner = threading.Thread(target=lambda: result.append(sup.run(until_exit=["capture"])), daemon=True)
     limit = 120.0 + 3.0 * sc.scene.frames / sc.scene.fps
     with zenoh.open(zenoh_config("peer", [graph.router], [])) as session, CpuSampler(sup) as sampler:
-        subs = [session.declare_subscriber(keys.topic(t), rec.on_sample)
-                for t in ("truth", "eye", "arm/state", "arm/target")]
-        subs.append(session.declare_subscriber(keys.health_all(), rec.on_sample))
-        token = session.liveliness().declare_token(keys.alive(OBSERVER))
         reenabler = None if reenable_after_s is None else Reenabler(session, keys, rec, sup.stop, reenable_after_s)
-        runner.start()
-        try:
-            if not enable_arm(session, keys, rec.arm_enabled, 120.0, sup.stop, operator="closedloop-bench"):
-                raise RuntimeError(f"the arm never reported motion enabled; logs in {logs}")
-            if reenabler is not None:
-                reenabler.start()
-            runner.join(timeout=limit)
-            if runner.is_alive():
-                raise RuntimeError(f"the closed loop did not finish within {limit:.0f} s; logs in {logs}")
-        finally:
-            sup.stop.set()
-            runner.join(timeout=60)
-            token.undeclare()
-            for s in subs:
-                s.undeclare()
-    if not result or result[0] != 0:
-        raise RuntimeError(f"the closed-loop graph failed; process logs are in {logs}")
+        record_closed_loop(session, sup, rec, ("truth", "eye", "arm/state", "arm/target"), limit_s=limit,
+                           enable_timeout_s=120.0, operator="closedloop-bench", observer=OBSERVER,
+                           on_enabled=None if reenabler is None else reenabler.start)
     counters = {}
     for c in sup.children:
         log = logs / f"{c.spec.name}.log"
@@ -648,11 +621,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reenable", type=float, nargs="?", const=0.5, default=None, metavar="SECONDS",
                    help="enable the arm again (as an operator) whenever it has held on refused targets (a jump) "
                         "for SECONDS (default 0.5); without it a refused jump holds the arm, as designed")
-    p.add_argument("--model", default=None, help="a YOLO .onnx instead of the shipped one")
-    p.add_argument("--arm-set", action="append", default=[], metavar="KEY=VALUE",
-                   help=f"an arm setting, after {' '.join(ARM_SETTINGS)} (repeatable)")
-    p.add_argument("--pose-set", action="append", default=[], metavar="KEY=VALUE",
-                   help=f"a pose setting, after {' '.join(POSE_SETTINGS)} (repeatable)")
+    add_closed_loop_args(p)
     p.add_argument("--log-dir", default=None, help="keep the processes' logs and the recordings here (per script)")
     p.add_argument("--json", default=None, metavar="OUT", help="write every figure and the targets as JSON")
     p.add_argument("-v", "--verbose", action="store_true")

@@ -33,6 +33,7 @@ from typing import Any
 from irisnav.bench.stats import table, write_json
 from irisnav.tools.netns import NetLab, NetnsError, check_can_build
 from irisnav.tools.orlab import LabError, OrLab, Watcher, make_certs, open_orlab, write_settings
+from irisnav.tools.procs import child_processes
 
 VISION = ("router", "detect", "fit", "pose", "recorder")
 ONE_MACHINE = ("recorder", "capture", "detect", "fit", "pose", "arm", "router")
@@ -151,18 +152,7 @@ def kill_supervised(w: Watcher, service: str, launcher_pid: int, after_restart: 
 
 def launcher_children(ppid: int) -> dict[str, int]:
     """The live children of the launcher ``ppid`` by service name (their ``--name``)."""
-    out: dict[str, int] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            args = [a.decode() for a in (d / "cmdline").read_bytes().split(b"\0")]
-        except OSError:
-            continue
-        if int(fields[1]) == ppid and fields[0] != "Z" and "--name" in args:
-            out[args[args.index("--name") + 1]] = int(d.name)
-    return out
+    return {args[args.index("--name") + 1]: pid for pid, args in child_processes(ppid).items() if "--name" in args}
 
 
 def one_machine_graph(tmp: Path) -> Path:

@@ -50,6 +50,22 @@ def stop(procs: Sequence[subprocess.Popen[bytes]], grace_s: float = 5.0) -> list
     return codes
 
 
+def child_processes(ppid: int) -> dict[int, list[str]]:
+    """The live (not zombie) children of process ``ppid``: pid -> command line, read from /proc."""
+    out: dict[int, list[str]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            args = [a.decode() for a in (d / "cmdline").read_bytes().split(b"\0")]
+        except OSError:
+            continue
+        if int(fields[1]) == ppid and fields[0] != "Z":
+            out[int(d.name)] = args
+    return out
+
+
 def wait_for_lines(path: Path, n: int, timeout_s: float, proc: subprocess.Popen[bytes] | None = None) -> int:
     """Wait until ``path`` has ``n`` lines (or ``proc`` exits, or time runs out); return the count."""
     deadline = time.monotonic() + timeout_s

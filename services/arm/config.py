@@ -9,6 +9,7 @@ import msgspec
 import numpy as np
 
 from services.common.anatomy import STANDOFF_MM
+from services.common.settings import check_number, check_numbers
 from services.common.transforms import FloatArray, transform_from_xyz_rpy
 
 Vec3 = tuple[float, float, float]
@@ -98,16 +99,17 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
     def validate(self) -> None:
         """Raise ArmConfigError naming the first bad setting."""
-        for name in ("standoff_mm", "control_rate_hz", "state_rate_hz", "v_max_mm_s", "w_max_deg_s",
-                     "a_max_mm_s2", "alpha_max_deg_s2", "stale_ms", "min_eye_distance_mm", "max_jump_mm",
-                     "max_jump_deg", "connect_timeout_s", "call_timeout_s", "reconnect_initial_s",
-                     "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2",
-                     "consistency_mm", "consistency_window_s",
-                     "max_pose_age_ms", "command_max_age_s", "max_target_speed_mm_s", "max_target_rate_deg_s",
-                     "target_rate_window_s", "max_follow_error_mm", "max_follow_error_deg", "follow_window_ms"):
-            _positive(name, getattr(self, name))
-        for name in ("smoothing_tau_s", "step_min_mm", "step_min_deg"):
-            _non_negative(name, getattr(self, name))
+        positive = ("standoff_mm", "control_rate_hz", "state_rate_hz", "v_max_mm_s", "w_max_deg_s",
+                    "a_max_mm_s2", "alpha_max_deg_s2", "stale_ms", "min_eye_distance_mm", "max_jump_mm",
+                    "max_jump_deg", "connect_timeout_s", "call_timeout_s", "reconnect_initial_s",
+                    "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2",
+                    "consistency_mm", "consistency_window_s",
+                    "max_pose_age_ms", "command_max_age_s", "max_target_speed_mm_s", "max_target_rate_deg_s",
+                    "target_rate_window_s", "max_follow_error_mm", "max_follow_error_deg", "follow_window_ms")
+        check_numbers(self, positive, lambda v: v > 0, "{name}={value} must be a positive finite number",
+                      ArmConfigError)
+        check_numbers(self, ("smoothing_tau_s", "step_min_mm", "step_min_deg"), lambda v: v >= 0,
+                      "{name}={value} must be a non-negative finite number", ArmConfigError)
         _in_range("max_clock_skew_ms", self.max_clock_skew_ms, 0.0, 1000.0)
         _in_range("max_camera_tilt_deg", self.max_camera_tilt_deg, 0.0, 180.0)
         _finite_vec("camera_axis_base", self.camera_axis_base)
@@ -147,19 +149,8 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         return transform_from_xyz_rpy(self.hand_eye_xyz_mm, (rpy[0], rpy[1], rpy[2]))
 
 
-def _positive(name: str, v: float) -> None:
-    if not (math.isfinite(v) and v > 0):
-        raise ArmConfigError(f"{name}={v} must be a positive finite number")
-
-
-def _non_negative(name: str, v: float) -> None:
-    if not (math.isfinite(v) and v >= 0):
-        raise ArmConfigError(f"{name}={v} must be a non-negative finite number")
-
-
 def _in_range(name: str, v: float, lo: float, hi: float) -> None:
-    if not (math.isfinite(v) and lo <= v <= hi):
-        raise ArmConfigError(f"{name}={v} is outside [{lo}, {hi}]")
+    check_number(name, v, lambda x: lo <= x <= hi, f"{{name}}={{value}} is outside [{lo}, {hi}]", ArmConfigError)
 
 
 def _finite_vec(name: str, v: Vec3) -> None:

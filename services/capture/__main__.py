@@ -8,15 +8,14 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from schemas import ArmState, CameraCalibration, DecodeError
+from schemas import ArmState, CameraCalibration
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
 from services.capture.sources import ArmFollower, Source, open_source
 from services.capture.synthetic import truth_message
-from services.common.bus import decode_for_topic
 from services.common.calibration import CalibrationError, parse_calibration
 from services.common.errors import BadInput
-from services.common.run import Service, open_service, publish_traced, service_main
+from services.common.run import Service, decode_or_reject, open_service, publish_traced, service_main
 from services.common.stage import stage_parser, stage_settings
 
 
@@ -68,12 +67,7 @@ def _follow_arm(svc: Service, source: ArmFollower, wait_s: float) -> bool:
             if source.following:
                 return True
             continue
-        try:
-            msg = decode_for_topic(item)
-        except DecodeError as exc:
-            svc.counters[f"rejected.{exc.reason}"] += 1
-            svc.log.warning("rejected message on %s: %s", item.topic, exc)
-            continue
+        msg = decode_or_reject(svc, item)
         if isinstance(msg, ArmState):
             source.follow(msg)
     return source.following

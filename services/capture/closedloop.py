@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from schemas import ArmState, CameraCalibration
+from services.capture.sources import IndexedSource
 from services.common.calibration import calibration_of
 from services.common.errors import BadInput
 from services.common.images import Frame
@@ -60,7 +61,7 @@ def rig_pose(T_base_cam0: F64, T_rig_cam_start: F64, axis: F64 = BASE_X) -> F64:
     return transform(R, T_base_cam0[:3, 3] - R @ T_rig_cam_start[:3, 3])
 
 
-class ArmFollowingSource:
+class ArmFollowingSource(IndexedSource):
     """Renders the scenario's frames in order from the newest camera pose handed to :meth:`follow`.
 
     ``read`` needs one pose first (the capture shell waits for it). A pose that cannot see the eye (it is not
@@ -128,10 +129,3 @@ class ArmFollowingSource:
         self._i += 1
         self.last_truth, self.last_stamp_ns = truth, stamp_ns
         return img
-
-    def rewind(self) -> bool:
-        self._i = 0
-        return True
-
-    def close(self) -> None:
-        pass

@@ -52,6 +52,20 @@ class ArmFollower(Protocol):
     def follow(self, state: ArmState) -> None: ...
 
 
+class IndexedSource:
+    """Base of the sources that play a fixed sequence by index: ``_i`` is the next frame's, so rewinding always
+    works, and there is nothing to release on close."""
+
+    _i: int = 0
+
+    def rewind(self) -> bool:
+        self._i = 0
+        return True
+
+    def close(self) -> None:
+        pass
+
+
 class VideoSource:
     """A video file, a V4L2 device index, or a stream URL through OpenCV's VideoCapture."""
 
@@ -89,7 +103,7 @@ class VideoSource:
         self._cap.release()
 
 
-class ImageFolderSource:
+class ImageFolderSource(IndexedSource):
     def __init__(self, folder: Path, fps: float | None = None) -> None:
         self.name = f"image folder {folder}"
         self.calibration: CameraCalibration | None = None
@@ -113,17 +127,8 @@ class ImageFolderSource:
             log.warning("skipping unreadable image %s", p)
         return None
 
-    def rewind(self) -> bool:
-        self._i = 0
-        return True
 
-    def close(self) -> None:
-        pass
-
-
-
-
-class PatternSource:
+class PatternSource(IndexedSource):
     """``pattern:WIDTHxHEIGHT``: a few noise frames in a cycle (transport benchmarks, tests)."""
 
     def __init__(self, size: str) -> None:
@@ -144,13 +149,6 @@ class PatternSource:
         f: Frame = self._frames[self._i % len(self._frames)]
         self._i += 1
         return f
-
-    def rewind(self) -> bool:
-        self._i = 0
-        return True
-
-    def close(self) -> None:
-        pass
 
 
 def open_source(spec: str) -> Source:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from schemas import CameraCalibration, EllipseMsg, EyeTruth, Header
+from services.capture.sources import IndexedSource
 from services.common.calibration import calibration_of
 from services.common.errors import BadInput
 from services.common.images import Frame
@@ -23,7 +24,7 @@ def truth_message(t: Truth, header: Header) -> EyeTruth:
                     iris_radius_mm=float(t.iris_radius_mm))
 
 
-class SyntheticSource:
+class SyntheticSource(IndexedSource):
     """Renders the scene's frames in order (its own frame count; rewinds for --loop)."""
 
     def __init__(self, scene_name: str) -> None:
@@ -46,10 +47,3 @@ class SyntheticSource:
         self._i += 1
         self.last_truth = truth
         return img
-
-    def rewind(self) -> bool:
-        self._i = 0
-        return True
-
-    def close(self) -> None:
-        pass

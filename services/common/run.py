@@ -195,16 +195,23 @@ def open_service(name: str, args: argparse.Namespace, conf: zenoh.Config | None 
                 svc._token.undeclare()
 
 
+def decode_or_reject(svc: Service, item: Received) -> Message | None:
+    """The message of one received sample, or None for a bad one (counted as ``rejected.<reason>`` and logged)."""
+    try:
+        return decode_for_topic(item)
+    except DecodeError as exc:
+        svc.counters[f"rejected.{exc.reason}"] += 1
+        svc.log.warning("rejected message on %s: %s", item.topic, exc)
+        return None
+
+
 def dispatch(svc: Service, stage: str, node: Node, item: Received,
              handle: Callable[[Message], Outputs] | None = None) -> None:
     """Decode one received sample (a bad one is rejected with a counted, logged reason), hand it
     to the node (``node.handle(topic, msg, now)``, or ``handle(msg)`` when given), and publish what it
     returns with this stage's trace stamp."""
-    try:
-        msg = decode_for_topic(item)
-    except DecodeError as exc:
-        svc.counters[f"rejected.{exc.reason}"] += 1
-        svc.log.warning("rejected message on %s: %s", item.topic, exc)
+    msg = decode_or_reject(svc, item)
+    if msg is None:
         return
     try:
         outs = handle(msg) if handle is not None else node.handle(item.topic, msg, time.time_ns())

@@ -1,5 +1,5 @@
-"""Settings and graph files: the one TOML reader and the one conversion to typed settings
-(docs/ARCHITECTURE.md §8).
+"""Settings and graph files: the one TOML reader, the one conversion to typed settings, and the number checks
+the settings' ``validate()`` methods share (docs/ARCHITECTURE.md §8).
 
 Precedence: defaults < TOML config file < command-line flags. Every error is a :class:`BadInput` that names the
 file: a syntax error with its line and column, an unknown or mistyped key with its path (``$.frames``).
@@ -7,7 +7,9 @@ file: a syntax error with its line and column, an unknown or mistyped key with i
 
 from __future__ import annotations
 
+import math
 import tomllib
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -16,6 +18,22 @@ import msgspec
 from services.common.errors import BadInput
 
 S = TypeVar("S", bound=msgspec.Struct)
+
+
+def check_number(name: str, value: object, ok: Callable[[float], bool], message: str,
+                 error: Callable[[str], Exception] = ValueError) -> None:
+    """Raise ``error(message.format(name=name, value=value))`` unless ``value`` is a finite number that ``ok``
+    accepts. ``message`` is a ``str.format`` template (``{name}``, ``{value}``, ``{value!r}``): each settings class
+    keeps its own wording."""
+    if not (isinstance(value, int | float) and math.isfinite(value) and ok(value)):
+        raise error(message.format(name=name, value=value))
+
+
+def check_numbers(settings: object, names: Iterable[str], ok: Callable[[float], bool], message: str,
+                  error: Callable[[str], Exception] = ValueError) -> None:
+    """:func:`check_number` on each of the fields ``names`` of ``settings``, in order (the first bad one raises)."""
+    for name in names:
+        check_number(name, getattr(settings, name), ok, message, error)
 
 
 def load_toml(path: str | Path, what: str) -> dict[str, Any]:

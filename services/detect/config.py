@@ -7,6 +7,8 @@ from pathlib import Path
 
 import msgspec
 
+from services.common.settings import check_numbers
+
 SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "irisnav_yolo.onnx"
 
 
@@ -33,10 +35,8 @@ class DetectConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         def bad(field: str, why: str) -> ValueError:
             return ValueError(f"detect config {field}={getattr(self, field)!r}: {why}")
 
-        for field in ("conf_threshold", "iou_threshold"):
-            v = getattr(self, field)
-            if not (math.isfinite(v) and 0.0 < v < 1.0):
-                raise bad(field, "must lie in (0, 1)")
+        check_numbers(self, ("conf_threshold", "iou_threshold"), lambda v: 0.0 < v < 1.0,
+                      "detect config {name}={value!r}: must lie in (0, 1)")
         if not 1 <= self.intra_op_threads <= 64:
             raise bad("intra_op_threads", "must be 1..64")
         if self.max_detections < 1:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from pathlib import Path
@@ -11,6 +10,7 @@ import msgspec
 
 from services.common.anatomy import STANDOFF_MM
 from services.common.errors import BadInput
+from services.common.settings import check_numbers
 
 
 class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -61,13 +61,9 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             raise ValueError(f"image_every {self.image_every} must be >= 1")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality {self.jpeg_quality} must be in 1..100")
-        for name in ("queue_mib", "rerun_queue"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} {getattr(self, name)} must be >= 1")
-        for name in ("flush_period_s", "standoff_mm", "gaze_arrow_mm"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} {v} must be > 0")
+        check_numbers(self, ("queue_mib", "rerun_queue"), lambda v: v >= 1, "{name} {value} must be >= 1")
+        check_numbers(self, ("flush_period_s", "standoff_mm", "gaze_arrow_mm"), lambda v: v > 0,
+                      "{name} {value} must be > 0")
 
 
 def keep_aside(path: str | Path, now_s: float | None = None) -> Path | None:
