@@ -211,17 +211,19 @@ class ScriptRun:
 
 
 def script_processes(scenario: str, *, recorder: Path | None, transport: str, model: str | None,
-                     arm_settings: Sequence[str], pose_settings: Sequence[str]) -> list[ProcessSpec]:
+                     arm_settings: Sequence[str], pose_settings: Sequence[str], rig_nice: int = 0
+                     ) -> list[ProcessSpec]:
     """The closed-loop graph (:func:`closed_loop_processes`) with capture sending ``transport`` and, if
     ``recorder`` (a folder) is given, the recorder writing ``run.rrd`` and ``run.mcap`` there, started before
-    capture, which waits for it."""
+    capture, which waits for it; the renderer (capture) and the recorder at niceness ``rig_nice``."""
     procs = closed_loop_processes(scenario, model=model, arm_settings=arm_settings, pose_settings=pose_settings,
                                   observer=OBSERVER)
     capture = procs[-1]
     capture.args += ["--transport", transport]
+    capture.nice = rig_nice
     if recorder is not None:
         capture.args += ["--wait-alive", "recorder"]
-        procs.insert(-1, ProcessSpec(name="recorder", args=[
+        procs.insert(-1, ProcessSpec(name="recorder", nice=rig_nice, args=[
             "-m", "services.recorder", "--rrd", str(recorder / "run.rrd"), "--mcap", str(recorder / "run.mcap"),
             "--health-period", "0.5"]))
     return procs
@@ -616,6 +618,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=SCRIPT_FPS, help=f"camera frames/s (default {SCRIPT_FPS:g})")
     p.add_argument("--transport", choices=["jpeg", "raw"], default="jpeg", help="how capture sends frames")
     p.add_argument("--no-recorder", dest="recorder", action="store_false", help="run without the recorder")
+    p.add_argument("--rig-nice", type=int, default=10, choices=range(20), metavar="0-19",
+                   help="niceness of the renderer (the test rig) and the recorder, so that on a shared machine the "
+                        "pipeline's stages get the CPU first (default 10; 0: all alike)")
     p.add_argument("--still-deg-s", type=float, default=STILL_DEG_S,
                    help=f"eye speed below which it counts as still (default {STILL_DEG_S:g} deg/s)")
     p.add_argument("--reenable", type=float, nargs="?", const=0.5, default=None, metavar="SECONDS",
@@ -663,7 +668,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 recording.mkdir(parents=True, exist_ok=True)
             procs = script_processes(names[s], recorder=recording if args.recorder else None,
                                      transport=args.transport, model=args.model, arm_settings=args.arm_set,
-                                     pose_settings=args.pose_set)
+                                     pose_settings=args.pose_set, rig_nice=args.rig_nice)
             t0 = time.monotonic()
             run = run_script(names[s], procs, work, args.reenable)
             figures[s] = measure(run, args.still_deg_s) | {"run_s": round(time.monotonic() - t0, 1)}
