@@ -277,7 +277,7 @@ def test_distorted_calibration_undistorts_the_ellipse() -> None:
 
 
 def test_jump_lowers_confidence_and_resets_the_filter() -> None:
-    node = PoseNode()
+    node = PoseNode(PoseConfig(min_confidence=0.1))  # the gate is off by default
     node.handle("camera_info", calibration(), now_ns=0)
     n = gaze(10.0, 20.0)
     for seq in range(3):

@@ -45,7 +45,9 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       sigmas plus ``gaze_gate_floor_deg`` (see ``core.fuse_gaze``); the pose reports the result's expected
       error as ``gaze_sigma_deg``; a disagreement halves the confidence.
     - ``min_confidence``: a pose less sure than this (fit x ambiguity x consistency x gaze agreement) is published
-      untracked (``untracked.low_confidence``): lost is better than wrong.
+      untracked (``untracked.low_confidence``). Off (0) by default: the fit's own gate is calibrated on real
+      images, and the product's other factors fall on real fits that are right (0.1 lost 22 of 25 right
+      surgery frames); the arm applies its own ``min_confidence``.
     - ``undistort``: map the ellipse and sclera centre through the calibration's distortion first
       (turn off if the fit stage already publishes undistorted pixels).
     - ``min_minor_px`` / ``max_tilt_deg`` / ``max_outside_px``: input sanity limits: smallest usable
@@ -71,7 +73,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     filter_reset_jump_mm: float = 5.0
     filter_reset_jump_deg: float = 20.0
     consistency_mm: float = 2.0
-    min_confidence: float = 0.1
+    min_confidence: float = 0.0
     camera_pose_max_gap_ms: float = 100.0
     eyeball_update_apart_mm: float = 2.0
     eyeball_process_mm2_s: float = 0.005
