@@ -211,12 +211,14 @@ def test_eyelids_cover_the_limbus() -> None:
 
 def test_eyelids_without_whiteness_weights_the_default() -> None:
     """The default leaves colour out (on real photos and surgery it removed more limbus edges than lid edges):
-    on the renderer's lids that costs accuracy at the strongest tilts -- measured 1 of 16 lost to the confidence
-    gate, 2 off by 20-32 px -- while near-frontal frames stay sub-pixel. A known cost, bounded here."""
+    on the renderer's lids that costs accuracy at the strongest tilts -- measured 2 of 16 lost to the confidence
+    gate (1-3 over RANSAC seeds; 256 hypotheses pick the lid-and-limbus consensus a little more often than 64 did,
+    and the real training split's limbi a good deal more often), 2 off by 20-32 px -- while near-frontal frames
+    stay sub-pixel. A known cost, bounded here."""
     frames = shots(get_scene("eyelids720"), 16, seed=5)
     results = [fit(s) for s in frames]
     err = errors(results, frames)
-    assert sum(not r.found for r in results) <= 1
+    assert sum(not r.found for r in results) <= 2
     assert np.sum(err[np.isfinite(err)] > 15.0) <= 2, err.round(2)
     frontal = [e for e, s in zip(err, frames, strict=True) if s.truth.iris_visible_fraction >= 0.74]
     assert frontal and np.median(frontal) <= 0.5, err.round(2)

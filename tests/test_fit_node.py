@@ -61,7 +61,7 @@ def test_fits_the_iris_and_copies_the_header(shot: Shot) -> None:
     assert msg.sclera_center_px is not None and shot.truth.sclera_center_px is not None
     assert math.dist(msg.sclera_center_px, shot.truth.sclera_center_px) <= 1.0
     assert msg.inliers >= 0.8 * FitConfig().rays and 0.5 < msg.confidence <= 1.0 and msg.residual_px < 0.5
-    assert node.counters == {"received.regions": 1, "published.iris": 1, "found": 1}
+    assert node.counters == {"received.regions": 1, "published.iris": 1, "found": 1, "track.started": 1}
     payload, encoding = encode(msg)
     assert decode(IrisFit, payload, encoding) == msg
 

@@ -72,24 +72,29 @@ def test_limbus_search_finds_the_limbus_from_an_offset_box() -> None:
     assert math.hypot(found.cx - t.cx, found.cy - t.cy) < 4.0 and found.a == pytest.approx(50.0, abs=3.0)
 
 
-def _oracle(name: str) -> list[tuple[bool, bool, float]]:
+def _oracle(name: str, seeds: range) -> list[tuple[bool, bool, float]]:
     """(found, right, confidence) of the fit with the annotated iris and eye boxes on the training split of a real
-    annotation file (what the fit does when the detector is right)."""
+    annotation file (what the fit does when the detector is right), for each RANSAC seed."""
     ann = load_annotations(REAL / name)
     out = []
     for e in ann.entries:
         if e.split != "train" or e.limbus is None or e.iris_box is None:
             continue
-        res = fit_iris(read_image(ann.resolve(e.image)), (0, 0), e.iris_box, e.eye_box, CFG)
-        out.append((res.found, is_found(res.ellipse, e.limbus), res.confidence))
+        img = read_image(ann.resolve(e.image))
+        for seed in seeds:
+            res = fit_iris(img, (0, 0), e.iris_box, e.eye_box, msgspec.structs.replace(CFG, seed=seed))
+            out.append((res.found, is_found(res.ellipse, e.limbus), res.confidence))
     return out
 
 
-@pytest.mark.parametrize("name,least_right,most_wrong", [("photos.json", 15, 1), ("surgery.json", 30, 3)])
+#: over 4 seeds (one seed's count moves by 1-3 with the random draws): measured photos 71 right / 6 wrong
+#: confident of 80, surgery 142 / 2 of 144 (the fit before the 256-hypothesis RANSAC and the pupil checks: 73 / 6
+#: and 131 / 11)
+@pytest.mark.parametrize("name,least_right,most_wrong", [("photos.json", 68, 7), ("surgery.json", 136, 4)])
 def test_real_limbi_with_the_annotated_boxes(name: str, least_right: int, most_wrong: int) -> None:
     """Lid margins, lashes, glasses glare, a swab over the limbus: with right boxes the fit finds most limbi, and
     what it gets wrong scores under the tracking threshold the stage ships with."""
-    res = _oracle(name)
+    res = _oracle(name, range(4))
     right = sum(f and r for f, r, _ in res)
     wrong_confident = sum(f and not r and c >= TRACK_THRESHOLD for f, r, c in res)
     assert right >= least_right and wrong_confident <= most_wrong, (right, wrong_confident, len(res))

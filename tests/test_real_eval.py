@@ -44,10 +44,14 @@ def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
     assert jitter["median"] is not None and jitter["median"] <= FLOORS["surgery"]["jitter_median_px"], jitter
 
 
-#: measured (this model, these settings): photos val found 0.625, precision 0.667, centre error median 1.32 px;
-#: surgery val found 0.923, precision 0.960, sequence jitter median 13.2 px. Floors guard against regressions;
-#: the issue's targets (0.90 / 0.98 / 1.5 px and 0.95 / 0.99 / 0.5 px) are not met yet.
+#: measured (this model, these settings): photos val found 0.688, precision 0.846, centre error median 1.44 px;
+#: surgery val found 1.000, precision 1.000, sequence jitter median 0.52 px (0.45-0.6 over RANSAC seeds). Before
+#: the fit's pupil checks and video track: photos 0.625 / 0.667 / 1.32 px, surgery 0.923 / 0.960 / 13.2 px. The
+#: floors allow one image's flip (machine-to-machine float differences). The issue's targets met: surgery found
+#: and precision; not yet: photos found 0.90 and precision 0.98 (the detector boxes a dark iris's pupil on "james":
+#: the fit loses most of those now rather than track them, but cannot find the limbus outside a crop cut to the
+#: pupil), surgery jitter 0.5 px (just above).
 FLOORS: dict[str, dict[str, float]] = {
-    "photos": {"found_rate": 0.56, "precision": 0.6, "centre_err_median_px": 2.0},
-    "surgery": {"found_rate": 0.84, "precision": 0.9, "jitter_median_px": 16.0},
+    "photos": {"found_rate": 0.62, "precision": 0.76, "centre_err_median_px": 1.6},
+    "surgery": {"found_rate": 0.96, "precision": 0.96, "jitter_median_px": 0.7},
 }

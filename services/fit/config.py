@@ -59,7 +59,9 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     microscope's light are seldom white, so colour only prefers edges, it does not remove them"""
     whiteness_range: tuple[float, float] = (0.7, 0.9)
     """whiteness (min/max colour channel, balanced on the sclera) mapped to weights 0..1"""
-    ransac_iterations: int = 64
+    ransac_iterations: int = 256
+    """hypotheses of the first search's RANSAC (64 left one real fit in ten to the luck of the draw: on the real
+    training split over 8 seeds 256 gave 827 right / 57 wrong fits against 801 / 68, and no slower)"""
     inlier_threshold_px: float = 1.0
     inlier_threshold_frac: float = 0.012
     """inlier distance: max(inlier_threshold_px, inlier_threshold_frac * radius)"""
@@ -86,12 +88,55 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     eye_gate_support: float = 0.6
     """the gate applies only to fits whose support is below this fraction of the rays"""
 
-    # video: the last found ellipse starts the next frame's search while it is this recent
+    # video: a track of the iris over the frames of a stream
     track_max_age_s: float = 0.25
+    """the track lives this long without a fit (its prediction starts the next frame's search); after that the
+    next fit starts a new track"""
+    track_search_frac: float = 0.2
+    """the track's prediction is refined (geometric fit, no RANSAC, no eye prior: the track took it in) on edges
+    within this fraction of the expected radius of it; if that fit stays within the gate below and its confidence
+    is at least track_keep x the track's last, it is taken without trying the other starts (other edges would only
+    make the fit jump between them)"""
+    track_keep: float = 0.85
+    """... otherwise it competes with the other starts, which must beat it by 1 / track_keep"""
+    track_gate_frac: float = 0.15
+    """a fit is the tracked iris when its centre is within this fraction of the track's major semi-axis of the
+    track's prediction (a partly hidden real limbus scatters by up to 0.1 from frame to frame; a 20 deg turn of
+    the eye moves it by about 0.7)"""
+    track_gate_sigmas: float = 4.0
+    """... or within this many times the track's expected scatter of a fit's centre, if that is more (the
+    scattered fits of a partly hidden limbus)"""
+    track_size_gate: float = 0.15
+    """... and its mean semi-axis within this fraction of the track's"""
+    track_jump_confidence: float = 0.5
+    """a fit that jumps from a recent track (an eye's jump, or an instrument's edge) is reported at once if its
+    confidence is at least this (a clear view: renders 0.8-1, real photos 0.4-0.8); otherwise it is not found
+    until track_confirm_frames consecutive fits agree with it (lost rather than wrong)"""
+    track_confirm_frames: int = 2
+    track_smoothing: bool = True
+    """report the track's filtered ellipse (a Kalman filter whose measurement noise is the fits' own frame-to-frame
+    scatter: renders' fits pass through, a partly hidden limbus's is smoothed); False: the fits as they are (the
+    gate and the confirmation still apply)"""
+    track_accel_frac: float = 0.02
+    """the filter's process noise: the eye's acceleration, in mean semi-axes per s^2 (against the fits' scatter:
+    how much a steady track trusts a new fit)"""
+    track_walk_frac: float = 0.008
+    """... and a random walk of each component, in mean semi-axes per sqrt(s) (0.12 px per frame for an 80 px
+    iris at 30 Hz): fits that scatter much less than that are reported as they are"""
+    track_snap_sigmas: float = 3.0
+    """a fit of at least track_jump_confidence further than this many times its expected spread from the track's
+    prediction is reported as it is (and the track moves there): a clear view of an eye that sped up is not
+    smoothed into a lag"""
+    track_rate_decay_s: float = 0.3
+    """the filter's rate of the centre decays with this time constant (an eye moves and stops, and a rate read
+    from scattered fits must not carry the track away); the shape has no rate"""
+    track_noise_frames: int = 9
+    """the fits' scatter is the median over this many of their last third differences"""
 
     # acceptance
     min_confidence: float = 0.05
-    """fits below this confidence (edge support x box agreement) are not found: lost rather than wrong"""
+    """fits below this confidence (edge support x box agreement x the pupil checks below) are not found: lost
+    rather than wrong"""
     box_tolerance: float = 0.12
     """box agreement: relative differences of size and centre (in box widths) that cost nothing: the box's own error"""
     box_sigma: float = 0.08
@@ -100,6 +145,19 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """least median (outside - inside) / outside of the image just outside (1.1-1.25) and inside (0.75-0.9 of
     the way from the centre) the inlier edges: the iris is darker than the sclera around it, even over-exposed;
     an eyeball's silhouette is not"""
+    eye_width_ratio: float = 3.4
+    """pupil check: an eye opening (the sclera box's width) up to this many iris diameters wide costs nothing
+    (adult eyes: 2.2-3; the real training split: at most 3.3); wider ones lower the confidence (0 = off)"""
+    eye_width_sigma: float = 0.4
+    """the Gaussian fall-off beyond eye_width_ratio (a fit 4.6 times narrower than the eye keeps 1 % of its
+    confidence: a pupil)"""
+    pupil_ring_range: tuple[float, float] = (0.25, 0.45)
+    """pupil check: the rise (relative to its bright side, median over the lateral rays) of a concentric
+    boundary 1.3-3 times the fit's size that costs nothing / all of the confidence (the limbus around a pupil:
+    0.3-0.8 on renders; beyond a limbus, at most 0.2 on the training split and renders, but real eye openings
+    brighten beyond a shadowed sclera and glasses' rims ring the eye: a margin above that)"""
+    pupil_ring_share: float = 0.6
+    """that boundary counts only if its rise is at least this share of the fit's own"""
     min_inliers: int = 16
     min_inlier_fraction: float = 0.2
     """least (whiteness-weighted) inlier support as a fraction of the rays"""
@@ -147,6 +205,38 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             ("max_size_ratio", self.max_size_ratio > self.min_size_ratio,
              f"must exceed min_size_ratio ({self.min_size_ratio})"),
             ("min_axis_ratio", self.min_axis_ratio <= 1.0, "must be <= 1"),
+            ("track_max_age_s", math.isfinite(self.track_max_age_s) and self.track_max_age_s >= 0.0,
+             "must be a finite number of seconds >= 0"),
+            ("track_gate_frac", math.isfinite(self.track_gate_frac) and self.track_gate_frac > 0.0,
+             "must be a positive finite number"),
+            ("track_search_frac", math.isfinite(self.track_search_frac) and 0.0 < self.track_search_frac < 1.0,
+             "must be in (0, 1)"),
+            ("track_keep", math.isfinite(self.track_keep) and 0.0 < self.track_keep <= 1.0, "must be in (0, 1]"),
+            ("track_gate_sigmas", math.isfinite(self.track_gate_sigmas) and self.track_gate_sigmas >= 0.0,
+             "must be a finite number >= 0"),
+            ("track_size_gate", math.isfinite(self.track_size_gate) and self.track_size_gate > 0.0,
+             "must be a positive finite number"),
+            ("track_jump_confidence", math.isfinite(self.track_jump_confidence)
+             and 0.0 <= self.track_jump_confidence <= 1.0, "must be in [0, 1] (0: every jump is reported at once)"),
+            ("track_confirm_frames", self.track_confirm_frames >= 1, "must be >= 1 (1: no confirmation)"),
+            ("track_accel_frac", math.isfinite(self.track_accel_frac) and self.track_accel_frac > 0.0,
+             "must be a positive finite number"),
+            ("track_walk_frac", math.isfinite(self.track_walk_frac) and self.track_walk_frac >= 0.0,
+             "must be a finite number >= 0"),
+            ("track_snap_sigmas", math.isfinite(self.track_snap_sigmas) and self.track_snap_sigmas > 0.0,
+             "must be a positive finite number"),
+            ("track_rate_decay_s", math.isfinite(self.track_rate_decay_s) and self.track_rate_decay_s > 0.0,
+             "must be a positive finite number of seconds"),
+            ("track_noise_frames", self.track_noise_frames >= 3, "must be >= 3"),
+            ("eye_width_ratio", math.isfinite(self.eye_width_ratio) and self.eye_width_ratio >= 0.0,
+             "must be a finite number >= 0 (0 turns the check off)"),
+            ("eye_width_sigma", math.isfinite(self.eye_width_sigma) and self.eye_width_sigma > 0.0,
+             "must be a positive finite number"),
+            ("pupil_ring_range", all(math.isfinite(v) for v in self.pupil_ring_range)
+             and 0.0 <= self.pupil_ring_range[0] <= self.pupil_ring_range[1],
+             "must be (low, high) with 0 <= low <= high (low == high turns the check off)"),
+            ("pupil_ring_share", math.isfinite(self.pupil_ring_share) and self.pupil_ring_share >= 0.0,
+             "must be a finite number >= 0"),
             ("interior_contrast", math.isfinite(self.interior_contrast) and -1.0 <= self.interior_contrast < 1.0,
              "must be in [-1, 1) (-1 turns the check off)"),
         ]

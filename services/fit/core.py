@@ -19,7 +19,7 @@
    along lid margins does not). If nothing is found with it, the fit is retried without it at
    half the confidence (the sclera box may be wrong).
 
-The refinement starts from a video's last fit, the coarse ellipse, the ellipse inscribed in the box and,
+The refinement starts from a video's track, the coarse ellipse, the ellipse inscribed in the box and,
 when none of those is well supported, an integro-differential limbus search; the better-supported result that
 fills the detector's box wins (box agreement also scales the confidence, and a fit under ``min_confidence``
 is reported as not found: lost rather than wrong). Search windows are sized from the box, so the pupil edge
@@ -28,6 +28,14 @@ left out; a large iris is fitted at a working scale. The working image is the da
 the sclera stays bright while the iris and the skin darken, unless another channel shows the iris clearly
 darker against the sclera beside it (a blue iris on a reddish sclera: red). The whiteness weights of step 2
 are a setting, off by default: real scleras in shadow, warm or microscope light are seldom white.
+
+A pupil boxed as the iris (a dark iris in a dark photo; a dilated pupil) fits its box and its edge well: the
+confidence falls with its size against the eye opening (:func:`eye_size_agreement`) and with the larger
+concentric boundary around it (:func:`pupil_likeness`), so it is lost rather than tracked.
+
+A video's fits are tracked by the node with the pure functions at the end (:class:`Track`): a Kalman filter whose
+measurement noise is the fits' own scatter (renders pass through, a partly hidden limbus is smoothed), a gate
+that tells a jump from scatter, and the track's prediction as the next frame's first start.
 
 Coordinates returned are full-frame pixels, origin at the top-left pixel's centre.
 """
@@ -78,7 +86,7 @@ class FitResult:
 
 
 def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: BoxPx | None,
-             config: FitConfig, previous: Ellipse | None = None) -> FitResult:
+             config: FitConfig, previous: Ellipse | None = None, previous_confidence: float = 0.0) -> FitResult:
     """Fit the limbus ellipse inside ``iris_box``.
 
     ``crop`` is the eye-region image (HxW mono or HxWx3 BGR, uint8) whose top-left pixel is at
@@ -86,7 +94,10 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
     The sclera centre is the sclera box's centre: the detector boxes the visible eye (sclera and
     iris inside the lid opening), so it does not follow the iris as the eye turns. Raises
     :class:`FitInputError` if the crop or the iris box is unusable. ``previous`` (full-frame), a video's
-    last fit, is tried first.
+    track's prediction, is refined first, on the edges near it (``track_search_frac``; geometric fit, no RANSAC):
+    if that fit stays where the track is expected and its confidence is at least ``track_keep`` x
+    ``previous_confidence`` (the track's last), it is taken without trying the other starts; otherwise it competes
+    with them, which must beat it by ``1 / track_keep``.
     """
     mono = to_mono(crop)
     ox, oy = offset
@@ -102,9 +113,9 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
     if scale < 1.0:
         # a large iris (a close-up, a surgical microscope) is fitted at a working scale: the refinement's
         # pixel-sized settings (blur, contrast span, sample step) suit irises of up to this radius
-        fit = _fit_scaled(mono, crop, box, sclera, config, prev, scale)
+        fit = _fit_scaled(mono, crop, box, sclera, config, prev, scale, previous_confidence)
     else:
-        fit = _fit_in_crop(mono, crop, box, sclera, config, prev)
+        fit = _fit_in_crop(mono, crop, box, sclera, config, prev, previous_confidence)
     centre = None if sclera_box is None else ((sclera_box[0] + sclera_box[2]) / 2.0,
                                               (sclera_box[1] + sclera_box[3]) / 2.0)
     e = fit.ellipse
@@ -113,7 +124,7 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
 
 
 def _fit_scaled(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig,
-                previous: Ellipse | None, scale: float) -> FitResult:
+                previous: Ellipse | None, scale: float, previous_confidence: float = 0.0) -> FitResult:
     """The fit on the crop resized by ``scale`` (< 1), its ellipse mapped back to crop pixels (pixel centres at
     integers in both: x_small = (x + 0.5) * scale - 0.5)."""
     h, w = mono.shape[:2]
@@ -124,11 +135,13 @@ def _fit_scaled(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg:
         return ((b[0] + 0.5) * sx - 0.5, (b[1] + 0.5) * sy - 0.5, (b[2] + 0.5) * sx - 0.5, (b[3] + 0.5) * sy - 0.5)
 
     small_mono = np.asarray(cv2.resize(mono, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
-    small_crop = small_mono if crop.ndim == 2 or crop.shape[2] == 1 else np.asarray(
+    # the colour pixels serve only the whiteness weights
+    small_crop = small_mono if crop.ndim == 2 or crop.shape[2] == 1 or not cfg.whiteness_weight else np.asarray(
         cv2.resize(crop, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
     prev = None if previous is None else Ellipse((previous.cx + 0.5) * sx - 0.5, (previous.cy + 0.5) * sy - 0.5,
                                                  previous.a * sx, previous.b * sy, previous.angle_deg)
-    fit = _fit_in_crop(small_mono, small_crop, down_box(box), None if sclera is None else down_box(sclera), cfg, prev)
+    fit = _fit_in_crop(small_mono, small_crop, down_box(box), None if sclera is None else down_box(sclera), cfg, prev,
+                       previous_confidence)
     e = fit.ellipse
     if e is None:
         return fit
@@ -336,7 +349,7 @@ class _Candidate:
 
 
 def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig,
-                 previous: Ellipse | None = None) -> FitResult:
+                 previous: Ellipse | None = None, previous_confidence: float = 0.0) -> FitResult:
     """The fit in crop pixels (sclera centre not set)."""
     radius = max(box[2] - box[0], box[3] - box[1]) / 2.0
     sx0, sy0, sx1, sy1 = _grow(box, cfg.search_frac + 0.2, mono.shape)
@@ -346,24 +359,95 @@ def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg
     bgr = crop[sy0:sy1, sx0:sx1] if crop.ndim == 3 and crop.shape[2] == 3 and cfg.whiteness_weight else None
     patch = _Patch(img, bgr, sx0, sy0)
     prior = _Prior.from_boxes(box, sclera, radius, cfg)
-    fit = _fit_with(prior, mono, patch, box, radius, cfg, previous)
+    fit = _fit_with(prior, mono, patch, box, radius, cfg, previous, previous_confidence)
     if not fit.found and (prior.eye is not None or prior.lid_band is not None):
         # the sclera box may be wrong; a fit that disagrees with it (its centre, its lid band) is worth half as much
-        retry = _fit_with(replace(prior, eye=None, lid_band=None), mono, patch, box, radius, cfg, previous)
+        retry = _fit_with(replace(prior, eye=None, lid_band=None), mono, patch, box, radius, cfg, previous,
+                          previous_confidence)
         fit = replace(retry, confidence=0.5 * retry.confidence) if retry.found else fit
+    if fit.found and fit.ellipse is not None:
+        # a pupil boxed as the iris (a dark iris, a dilated pupil) fills its box and is well supported: what gives
+        # it away is its size against the eye opening, or the larger boundary around it (the limbus)
+        fit = replace(fit, confidence=fit.confidence * eye_size_agreement(fit.ellipse, sclera, cfg)
+                      * (1.0 - pupil_likeness(mono, fit.ellipse, prior.lid_band, cfg)))
     if fit.found and fit.confidence < cfg.min_confidence:
         return replace(fit, found=False, reason="low_confidence")  # lost rather than wrong
     return fit
 
 
+def eye_size_agreement(e: Ellipse, sclera: BoxPx | None, cfg: FitConfig) -> float:
+    """In (0, 1]: 1 unless the eye opening (the sclera box's width) is more than ``eye_width_ratio`` iris
+    diameters (``2 a``) wide, then a Gaussian fall-off of width ``eye_width_sigma`` (in those ratios).
+
+    An adult eye opening is 2.2-3 iris diameters wide (about 28 mm against 11.8 mm), a pupil 0.2-0.7 of the
+    iris: a fit 4-6 times narrower than the eye is a pupil (or a glint, a fold) in a box the detector put on it.
+    A sclera box cut by the image's border (a close-up) is narrower, never wider: it costs nothing."""
+    if sclera is None or cfg.eye_width_ratio <= 0 or e.a <= 0:
+        return 1.0
+    ratio = (sclera[2] - sclera[0]) / (2.0 * max(e.a, e.b))
+    over = max(ratio - cfg.eye_width_ratio, 0.0) / cfg.eye_width_sigma
+    return math.exp(-0.5 * over * over)
+
+
+def pupil_likeness(mono: Image, e: Ellipse, band: tuple[float, float] | None, cfg: FitConfig) -> float:
+    """In [0, 1]: how clearly a larger dark->bright boundary surrounds ``e`` (crop px) concentrically, as the
+    limbus surrounds the pupil.
+
+    Rays through the ellipse scaled by 0.9-3 (its shape, its centre) in the two lateral sectors (the lids cover
+    the top and bottom; rows outside ``band`` are left out); the rise of each ray across +-0.1 of the scale,
+    relative to its bright side, is taken by the median over each sector's rays and the weaker sector (both sides
+    must rise, as :func:`limbus_search`). Beyond 1.3 x (clear of the candidate's own edge) the strongest such ring
+    must be at least ``pupil_ring_share`` of the candidate's own rise; its strength then maps
+    ``pupil_ring_range`` to 0..1. A limbus has sclera and then lid or skin beyond it: darker, not a ring."""
+    lo, hi = cfg.pupil_ring_range
+    if hi <= lo:
+        return 0.0
+    scales = np.arange(0.9, 3.0 + 1e-9, 0.025)
+    deg = np.concatenate([np.linspace(-40.0, 40.0, 17), np.linspace(140.0, 220.0, 17)])
+    t = np.radians(deg)
+    th = math.radians(e.angle_deg)
+    c, s = math.cos(th), math.sin(th)
+    # the sectors are image directions: the parametric angle of the point in direction t
+    ux0, uy0 = np.cos(t), np.sin(t)
+    u, v = (c * ux0 + s * uy0) / e.a, (-s * ux0 + c * uy0) / e.b
+    norm = np.hypot(u, v)
+    ux, uy = ux0 / norm, uy0 / norm  # the ellipse's point in each direction, relative to its centre
+    xs = (e.cx + np.outer(scales, ux)).astype(np.float32)
+    ys = (e.cy + np.outer(scales, uy)).astype(np.float32)
+    vals = cv2.remap(mono.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=math.nan).astype(np.float64)
+    if band is not None:
+        vals[(ys < band[0]) | (ys > band[1])] = math.nan
+    d = 4  # +-0.1 of the scale
+    rise = np.full(vals.shape, math.nan)
+    rise[d:-d] = (vals[2 * d:] - vals[:-2 * d]) / np.maximum(vals[2 * d:], 32.0)
+    left = deg > 90.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        sides = [np.where(np.isfinite(rise[:, m]).sum(axis=1) >= 5, nan_median(rise[:, m], axis=1), math.nan)
+                 for m in (left, ~left)]
+    ring = np.fmin(sides[0], sides[1])  # NaN when either side has too few rays
+    own = ring[int(np.argmin(np.abs(scales - 1.0)))]
+    outer = ring[scales >= 1.3]
+    if not np.isfinite(outer).any():
+        return 0.0
+    best = float(np.nanmax(outer))
+    if math.isfinite(own) and best < cfg.pupil_ring_share * own:
+        return 0.0
+    return float(np.clip((best - lo) / (hi - lo), 0.0, 1.0))
+
+
 def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: float, cfg: FitConfig,
-              previous: Ellipse | None = None) -> FitResult:
+              previous: Ellipse | None = None, previous_confidence: float = 0.0) -> FitResult:
     threshold = max(cfg.inlier_threshold_px, cfg.inlier_threshold_frac * radius)
+
+    # the track's start draws its own random numbers: the other starts' fits do not depend on whether it ran
+    track_rng = np.random.default_rng([cfg.seed, 1])
     rng = np.random.default_rng(cfg.seed)
 
     def starts() -> Iterator[Ellipse]:
         """The paper's coarse ellipse, the box's inscribed ellipse, then (only if neither gave a well-supported
-        fit: the loop below stops at one) the limbus search's circle; a video's last fit comes first."""
+        fit: the loop below stops at one) the limbus search's circle; a video's track comes first."""
         if previous is not None and not prior.rejection(previous, eye=False):
             yield previous
         coarse = _coarse_ellipse(mono, box, radius, prior, cfg, rng)
@@ -379,21 +463,36 @@ def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: flo
     best: _Candidate | None = None
     reason = "no_edges"
     rejected: _Candidate | None = None
+    least = max(cfg.min_inliers, cfg.min_inlier_fraction * cfg.rays)
+    best_rank = 0.0
     for start in starts():
-        cand, reason = _refine(patch, start, radius, threshold, prior, cfg, rng)
+        tracked = start is previous
+        # a video's track is searched for close to where it is expected: the edges it followed, not others
+        search = cfg.track_search_frac if tracked else cfg.search_frac
+        cand, reason = _refine(patch, start, radius, threshold, prior, cfg, track_rng if tracked else rng, search,
+                               tracked)
         if cand is not None and not reason:
             # a fit seen nearly all round needs no eye prior (which is only weak perspective)
             reason = prior.rejection(cand.ellipse, eye=cand.support < cfg.eye_gate_support * cfg.rays)
         if cand is None or reason:
             rejected = rejected or cand
             continue
+        rank = cand.score(threshold) * box_agreement(cand.ellipse, box, cfg)
+        if tracked:
+            assert previous is not None
+            if not track_agrees(cand.ellipse, previous, cfg):
+                continue  # it wandered off from where the track is expected: it is no evidence for it (or against)
+            if cand.support >= least and min(rank / cfg.rays, 1.0) >= max(
+                    cfg.min_confidence, cfg.track_keep * previous_confidence):
+                best = cand  # the track, found where it was expected: other starts would only make it jump about
+                break
+            rank /= cfg.track_keep  # found, but less sure than before: the others must do clearly better
         # the better-supported candidate that fills the box wins (a pupil, lid or instrument edge does not)
-        if best is None or (cand.score(threshold) * box_agreement(cand.ellipse, box, cfg)
-                            > best.score(threshold) * box_agreement(best.ellipse, box, cfg)):
-            best = cand
+        if best is None or rank > best_rank:
+            best, best_rank = cand, rank
         if best.score(threshold) >= 0.6 * cfg.rays:
             break
-    if best is not None and best.support < max(cfg.min_inliers, cfg.min_inlier_fraction * cfg.rays):
+    if best is not None and best.support < least:
         rejected, best, reason = best, None, "too_few_inliers"
     if best is None:
         e = None if rejected is None else rejected.ellipse
@@ -456,7 +555,7 @@ def limbus_search(img: NDArray[np.float32], box: BoxPx, radius: float, origin: t
     step[:, :, 2:-2] = (v[:, :, 4:] + v[:, :, 3:-1]) - (v[:, :, 1:-3] + v[:, :, :-4])  # rise across ~2 bins
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        per_sector = np.stack([np.nanmedian(step[:, sector_of == k, :], axis=1) for k in range(len(sectors))], 1)
+        per_sector = np.stack([nan_median(step[:, sector_of == k, :], axis=1) for k in range(len(sectors))], 1)
         # the two lateral sectors must both rise: take the weaker of them, plus half the lower one
         score = np.minimum(per_sector[:, 0], per_sector[:, 1]) + 0.5 * np.nan_to_num(per_sector[:, 2], nan=0.0)
     score = np.where(np.isfinite(score), score, -np.inf)
@@ -465,6 +564,17 @@ def limbus_search(img: NDArray[np.float32], box: BoxPx, radius: float, origin: t
     if not np.isfinite(score[i, j]) or score[i, j] <= 0:
         return None
     return Ellipse(float(cxs[i]) + ox, float(cys[i]) + oy, float(rho[j]), float(rho[j]), 0.0)
+
+
+def nan_median(v: FloatArray, axis: int) -> FloatArray:
+    """The median along ``axis`` of the finite values (NaN where there are none): ``np.nanmedian`` without its
+    masked arrays (ten times faster on the small arrays here)."""
+    srt = np.sort(v, axis=axis)  # NaN sorts last
+    n = np.isfinite(v).sum(axis=axis, keepdims=True)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0), axis=axis)
+    hi = np.take_along_axis(srt, np.maximum(n // 2, 0), axis=axis)
+    out = np.squeeze(0.5 * (lo + hi), axis=axis)
+    return np.where(np.squeeze(n, axis=axis) > 0, out, math.nan)
 
 
 # -------------------------------------------------------------------------- coarse step (the paper)
@@ -504,21 +614,31 @@ def _coarse_ellipse(mono: Image, box: BoxPx, radius: float, prior: _Prior, cfg: 
 
 
 def _refine(patch: _Patch, start: Ellipse, radius: float, threshold: float, prior: _Prior, cfg: FitConfig,
-            rng: np.random.Generator) -> tuple[_Candidate | None, str]:
+            rng: np.random.Generator, search_frac: float | None = None,
+            tracked: bool = False) -> tuple[_Candidate | None, str]:
     """Edge points along the normals of the current ellipse, then: on the first (widest) search
     RANSAC and a direct fit of its inliers; on the last, the geometric fit with the eye prior;
-    in between, Tukey-weighted direct fits. Each window is ``search_shrink`` x the last."""
+    in between, Tukey-weighted direct fits. Each window is ``search_shrink`` x the last, the first
+    ``search_frac`` (default ``cfg.search_frac``) x ``radius``. A ``tracked`` start (a video's track, close
+    to the limbus already) takes the geometric fit from the start (no RANSAC to pick other edges, so a still
+    image refitted from its own fit gives that fit again) and up to two more searches until it settles."""
     e = start
     pts, wts = np.empty((0, 2)), np.empty(0)
-    for it in range(cfg.refine_iterations):
-        half = max(cfg.search_min_px, cfg.search_frac * radius * cfg.search_shrink**it)
+    frac = cfg.search_frac if search_frac is None else search_frac
+    # a tracked start refits until it settles (the eye may have moved by most of the first window)
+    for it in range(cfg.refine_iterations + (2 if tracked else 0)):
+        half = max(cfg.search_min_px, frac * radius * cfg.search_shrink**it)
         pts, wts = _edge_points(patch, e, half, cfg)
         if prior.lid_band is not None:
             inside = (pts[:, 1] >= prior.lid_band[0]) & (pts[:, 1] <= prior.lid_band[1])
             pts, wts = pts[inside], wts[inside]
         if len(pts) < cfg.min_inliers:
             return None, "too_few_edges"
-        if it == 0:
+        if tracked:
+            # no eye prior: the track's fit took it in already, and refitting it again and again on fresh edges
+            # would walk the fit towards it (a still image's track drifting)
+            fitted = _lm_fit(e, pts, wts, threshold, replace(prior, eye=None), cfg)
+        elif it == 0:
             inliers = _ransac_conic(pts, wts, threshold, cfg.ransac_iterations, prior, rng)
             if inliers is None or inliers.sum() < cfg.min_inliers:
                 return None, "no_consensus"
@@ -531,7 +651,10 @@ def _refine(patch: _Patch, start: Ellipse, radius: float, threshold: float, prio
             fitted = _tukey_refit(e, pts, wts, threshold)
         if fitted is None:
             return None, "no_ellipse"
+        moved = max(abs(fitted.cx - e.cx), abs(fitted.cy - e.cy), abs(fitted.a - e.a), abs(fitted.b - e.b))
         e = fitted
+        if tracked and it >= cfg.refine_iterations - 1 and moved < 0.25 * cfg.search_min_px:
+            break
     d = np.abs(_signed_distances(_params(e), pts)[0])
     inl = (d < threshold) & (wts > 0.5)
     if inl.sum() < 5:
@@ -707,6 +830,144 @@ def _eye_residuals(P: FloatArray, prior: _Prior) -> FloatArray:
     minor = P[:, 4] + np.where(P[:, 2] >= P[:, 3], 0.5 * math.pi, 0.0)
     dx, dy = prior.eye_offset(P[:, 0], P[:, 1], a, b, minor)
     return np.stack([dx, dy], axis=1) / (prior.eye_sigma_frac * a)[:, None]
+
+
+# ------------------------------------------------------------------------------------- video track
+
+
+@dataclass(frozen=True)
+class Track:
+    """A video's iris track: a Kalman filter on five ellipse components (centre x, y, mean semi-axis, and the
+    ellipticity vector ``(a - b) / 2 (cos 2 angle, sin 2 angle)``: all in px and continuous however the ellipse
+    turns), the centre's with a rate that decays (an eye moves, then stops), each with its measurement noise
+    estimated from the fits themselves.
+
+    ``x`` holds (value, rate per s) per component, ``P`` their 2x2 covariances; ``scatter`` the last
+    ``track_noise_frames`` normalised third differences of the components (the fits' scatter about a smooth
+    motion: a steady or steadily speeding motion has none); ``recent`` the last three fits' (time, components);
+    ``fits`` how many fits the track has taken."""
+
+    t_s: float
+    x: FloatArray
+    P: FloatArray
+    scatter: tuple[FloatArray, ...]
+    recent: tuple[tuple[float, FloatArray], ...]
+    fits: int = 1
+
+    @property
+    def ellipse(self) -> Ellipse:
+        return components_ellipse(self.x[:, 0])
+
+    @property
+    def noise_px(self) -> FloatArray:
+        """Each component's measurement noise (standard deviation, px): the median third difference scaled to a
+        normal spread, so one odd fit or one step of the eye does not count; 0 until three are known."""
+        if len(self.scatter) < 3:
+            return np.zeros(5)
+        return 1.4826 * np.median(np.stack(self.scatter), axis=0)
+
+
+def ellipse_components(e: Ellipse) -> FloatArray:
+    """(cx, cy, (a + b) / 2, (a - b) / 2 cos 2t, (a - b) / 2 sin 2t), t the angle of the ``a`` axis."""
+    t = math.radians(2.0 * e.angle_deg)
+    h = (e.a - e.b) / 2.0
+    return np.array([e.cx, e.cy, (e.a + e.b) / 2.0, h * math.cos(t), h * math.sin(t)])
+
+
+def components_ellipse(z: FloatArray) -> Ellipse:
+    """The inverse of :func:`ellipse_components` (a >= b, angle in [0, 180))."""
+    h = float(math.hypot(z[3], z[4]))
+    m = max(float(z[2]), h + 1e-6)
+    return normalize_ellipse(float(z[0]), float(z[1]), m + h, m - h, math.degrees(math.atan2(z[4], z[3])) / 2.0)
+
+
+def track_start(e: Ellipse, t_s: float) -> Track:
+    """A new track at the fit ``e``: its position as measured, its rate unknown (about a semi-axis per s)."""
+    z = ellipse_components(e)
+    x = np.stack([z, np.zeros(5)], axis=1)
+    P = np.tile(np.diag([0.0, max(z[2], 1.0) ** 2]), (5, 1, 1))
+    P[2:, 1, 1] = 0.0  # the shape has no rate (see track_update)
+    return Track(t_s, x, P, (), ((t_s, z),))
+
+
+def _transition(dt: float, cfg: FitConfig) -> FloatArray:
+    """The rate decays with time constant ``track_rate_decay_s``: it carries a value ``tau (1 - exp(-dt / tau))``."""
+    keep = math.exp(-dt / cfg.track_rate_decay_s)
+    return np.array([[1.0, cfg.track_rate_decay_s * (1.0 - keep)], [0.0, keep]])
+
+
+def track_predict(track: Track, t_s: float, cfg: FitConfig) -> Ellipse:
+    """The track's ellipse extrapolated to ``t_s``."""
+    F = _transition(max(t_s - track.t_s, 0.0), cfg)
+    return components_ellipse(track.x @ F[0])
+
+
+def track_agrees(e: Ellipse, ref: Ellipse, cfg: FitConfig, spread_px: float = 0.0) -> bool:
+    """``e`` is the same iris as ``ref``: its centre within ``track_gate_frac`` of ``ref``'s major semi-axis
+    or ``track_gate_sigmas`` x ``spread_px`` (the track's expected scatter of a fit's centre), whichever is
+    more, and its mean semi-axis within ``track_size_gate`` (relative)."""
+    size = (ref.a + ref.b) / 2.0
+    gate = max(cfg.track_gate_frac * ref.a, cfg.track_gate_sigmas * spread_px)
+    return (math.hypot(e.cx - ref.cx, e.cy - ref.cy) <= gate
+            and abs((e.a + e.b) / 2.0 / size - 1.0) <= cfg.track_size_gate)
+
+
+def track_spread(track: Track, t_s: float, cfg: FitConfig) -> float:
+    """The expected distance (rms, px) of a fit's centre at ``t_s`` from the track's prediction: the fits' own
+    scatter and the prediction's uncertainty."""
+    F = _transition(max(t_s - track.t_s, 0.0), cfg)
+    var = [float(F[0] @ track.P[k] @ F[0]) for k in (0, 1)]
+    return math.sqrt(var[0] + var[1] + float(np.sum(track.noise_px[:2] ** 2)))
+
+
+def track_update(track: Track, e: Ellipse, t_s: float, cfg: FitConfig, confidence: float = 0.0) -> Track:
+    """The track after the fit ``e`` at ``t_s`` (which agrees with it) of confidence ``confidence``.
+
+    Each component's measurement noise is the fits' own scatter (:attr:`Track.noise_px`): a fit's difference from
+    the parabola through the three before it (their Lagrange extrapolation), over ``sqrt(1 + sum L_i^2)``, is
+    white noise of the fits' spread, and zero for a steady or steadily speeding motion, so a renderer's or a
+    clear view's fits (hundredths of a pixel) pass through at once, and a partly hidden limbus's (pixels) is
+    smoothed. The process noise is an acceleration of ``track_accel_frac`` mean semi-axes per s^2
+    and a random walk of ``track_walk_frac`` mean semi-axes per sqrt(s). A confident fit (at least
+    ``track_jump_confidence``) further from the prediction than ``track_snap_sigmas`` x its expected spread (the
+    eye sped up, or stopped, faster than the filter assumes) is taken as it is: a clear view is not smoothed into
+    a lag."""
+    z = ellipse_components(e)
+    dt = max(t_s - track.t_s, 0.0)  # 0: the same instant again (a repeated frame)
+    scatter = track.scatter
+    if len(track.recent) == 3 and dt > 0:
+        ts = [t for t, _ in track.recent]
+        if ts[0] < ts[1] < ts[2]:
+            L = [math.prod((t_s - ts[j]) / (ts[i] - ts[j]) for j in range(3) if j != i) for i in range(3)]
+            pred = sum(li * zi for li, (_, zi) in zip(L, track.recent, strict=True))
+            dd = np.abs(z - pred) / math.sqrt(1.0 + sum(li * li for li in L))
+            scatter = (*scatter, dd)[-cfg.track_noise_frames:]
+    F = _transition(dt, cfg)
+    x = track.x @ F.T
+    size = max(float(x[2, 0]), 1.0)
+    G = np.array([dt * dt / 2.0, dt])
+    P = F @ track.P @ F.T + (cfg.track_accel_frac * size) ** 2 * np.outer(G, G)
+    # and a random walk of the value: fits steadier than it (a render's, a clear view's) pass through unsmoothed
+    P[:, 0, 0] += (cfg.track_walk_frac * size) ** 2 * dt
+    R = Track(t_s, x, P, scatter, track.recent).noise_px ** 2 + 1e-12
+    # the first fits were taken before their scatter was known: the track's value is no surer than their mean
+    P[:, 0, 0] = np.maximum(P[:, 0, 0], R / track.fits)
+    K = P[:, :, 0] / (P[:, 0, 0] + R)[:, None]
+    innov = z - x[:, 0]
+    if confidence >= cfg.track_jump_confidence and np.any(
+            np.abs(innov[:2]) > cfg.track_snap_sigmas * np.sqrt(P[:2, 0, 0] + R[:2])):
+        x[:, 0] = z
+        P[:, 0, 0] = R
+        P[:, 0, 1] = P[:, 1, 0] = 0.0
+    else:
+        x = x + K * innov[:, None]
+        P = P - K[:, :, None] * P[:, None, 0, :]
+    # the shape has no rate: read from scattered fits of a partly hidden limbus it would carry the shape away (it
+    # follows a turning eye through the random walk and the fits)
+    x[2:, 1] = 0.0
+    P[2:, 0, 1] = P[2:, 1, 0] = P[2:, 1, 1] = 0.0
+    recent = (*track.recent, (t_s, z))[-3:] if dt > 0 else track.recent
+    return Track(t_s, x, P, scatter, recent, track.fits + 1)
 
 
 # ----------------------------------------------------------------------------------- conic fitting

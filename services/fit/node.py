@@ -1,10 +1,18 @@
 """The fit stage as a state machine: one IrisFit out for every Regions in, so downstream sees
-every frame (``found=False`` with a reason when there is no iris box, bad input, or no fit)."""
+every frame (``found=False`` with a reason when there is no iris box, bad input, or no fit).
+
+A stream's fits are tracked (:class:`services.fit.core.Track`): a fit that agrees with the track's prediction
+updates it and the track's filtered ellipse is reported; one that does not (an eye's jump, or an instrument's
+edge taken for the limbus) is reported at once only if it is confident (``track_jump_confidence``), otherwise
+not found (``unconfirmed_jump``) until ``track_confirm_frames`` consecutive fits agree with it: a lost frame
+rather than a wrong track. Without a recent track (the first frame, or ``track_max_age_s`` after the last fit)
+the fit starts a new one. The track's prediction starts the next frame's search while it is recent."""
 
 from __future__ import annotations
 
 import collections
 import logging
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -12,7 +20,19 @@ import numpy as np
 from schemas import Box, Crop, EllipseMsg, IrisFit, Message, Regions
 from services.common.geometry import Ellipse
 from services.fit.config import FitConfig
-from services.fit.core import BoxPx, FitInputError, FitResult, Image, fit_iris
+from services.fit.core import (
+    BoxPx,
+    FitInputError,
+    FitResult,
+    Image,
+    Track,
+    fit_iris,
+    track_agrees,
+    track_predict,
+    track_spread,
+    track_start,
+    track_update,
+)
 
 log = logging.getLogger("irisnav.fit")
 
@@ -27,7 +47,9 @@ class FitNode:
         self.config = config if config is not None else FitConfig()
         self.config.validate()
         self.counters: collections.Counter[str] = collections.Counter()
-        self._last: tuple[Ellipse, int] | None = None  # the last found ellipse and its stamp (a video's track)
+        self._track: Track | None = None  # the stream's iris track
+        self._pending: tuple[Ellipse, float, int] | None = None  # a jump or start awaiting confirmation: fit, t, count
+        self._track_confidence = 0.0  # the confidence of the track's last fit
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         if topic != "regions":
@@ -37,9 +59,7 @@ class FitNode:
             self._reject(msg, "wrong_type", f"expected Regions on 'regions', got {type(msg).__name__}")
             return []
         self.counters["received.regions"] += 1
-        result = self._fit(msg)
-        if result.found and result.ellipse is not None:
-            self._last = (result.ellipse, msg.header.stamp_ns)
+        result = self._tracked(self._fit(msg), msg.header.stamp_ns * 1e-9)
         self.counters["published.iris"] += 1
         self.counters["found" if result.found else f"not_found.{result.reason}"] += 1
         return [("iris", _to_message(msg, result))]
@@ -64,18 +84,49 @@ class FitNode:
             return self._reject(msg, "no_crop", "regions carry an iris box but no crop")
         try:
             pixels = _pixels(msg.crop)
-            return fit_iris(pixels, (msg.crop.x0, msg.crop.y0), _xyxy(iris), sclera_box, self.config,
-                            self._previous(msg.header.stamp_ns))
+            previous = self._previous(msg.header.stamp_ns)
+            return fit_iris(pixels, (msg.crop.x0, msg.crop.y0), _xyxy(iris), sclera_box, self.config, previous,
+                            self._track_confidence if previous is not None else 0.0)
         except FitInputError as exc:
             return self._reject(msg, exc.reason, str(exc))
         except (ValueError, cv2.error, np.linalg.LinAlgError) as exc:  # a bug, but never a crash
             return self._reject(msg, "fit_error", f"{type(exc).__name__}: {exc}", exc_info=True)
 
     def _previous(self, stamp_ns: int) -> Ellipse | None:
-        """The last found ellipse if it is recent (a video: it starts this frame's search)."""
-        if self._last is None or not 0 <= stamp_ns - self._last[1] <= self.config.track_max_age_s * 1e9:
+        """The track's prediction if the track is recent (a video: it starts this frame's search)."""
+        track = self._recent(stamp_ns * 1e-9)
+        return None if track is None else track_predict(track, stamp_ns * 1e-9, self.config)
+
+    def _recent(self, t_s: float) -> Track | None:
+        """The track unless it is older than ``track_max_age_s`` or newer than ``t_s`` (a new stream)."""
+        if self._track is None or not 0.0 <= t_s - self._track.t_s <= self.config.track_max_age_s:
             return None
-        return self._last[0]
+        return self._track
+
+    def _tracked(self, result: FitResult, t_s: float) -> FitResult:
+        """The fit as reported given the track (which it updates, starts or leaves): see the module's doc."""
+        cfg = self.config
+        track = self._recent(t_s)
+        if track is None:
+            self._track = None
+        if self._pending is not None and not 0.0 < t_s - self._pending[1] <= cfg.track_max_age_s:
+            self._pending = None
+        if not result.found or result.ellipse is None:
+            return result
+        e = result.ellipse
+        if track is not None and track_agrees(e, track_predict(track, t_s, cfg), cfg, track_spread(track, t_s, cfg)):
+            self._track = track_update(track, e, t_s, cfg, result.confidence)
+            self._pending, self._track_confidence = None, result.confidence
+            return replace(result, ellipse=self._track.ellipse) if cfg.track_smoothing else result
+        count = 1
+        if self._pending is not None and track_agrees(e, self._pending[0], cfg):
+            count = self._pending[2] + 1
+        if track is None or result.confidence >= cfg.track_jump_confidence or count >= cfg.track_confirm_frames:
+            self._track, self._pending, self._track_confidence = track_start(e, t_s), None, result.confidence
+            self.counters["track.started" if track is None else "track.jumped"] += 1
+            return result
+        self._pending = (e, t_s, count)
+        return replace(result, found=False, reason="unconfirmed_jump")
 
     def _reject(self, msg: Message, reason: str, detail: str, exc_info: bool = False) -> FitResult:
         self.counters[f"rejected.{reason}"] += 1
