@@ -15,7 +15,7 @@ from schemas.eye import EyePose
 from services.arm import safety
 from services.arm.config import ArmConfig
 from services.arm.core import EyeInBase, Limits, at_rest, limit_step
-from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.common.anatomy import LIMBUS_DEPTH_MM
 from services.common.transforms import pose_delta, rpy_to_matrix, transform
 from services.pose.core import mirror_normal
 from tests.test_arm_safety import Rig
@@ -70,7 +70,6 @@ def test_a_camera_swinging_30_degrees_around_the_eye_keeps_it_near_the_image_cen
 
 # ---- the arm checks a pose against the recent ones -----------------------------------------------------------------
 
-LIMBUS_DEPTH_MM = math.sqrt(EYEBALL_RADIUS_MM**2 - IRIS_RADIUS_MM**2)
 
 
 def _wrong_picks_after(rig: Rig, seconds: float) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from schemas import ArmState, CameraCalibration, EllipseMsg, EyePose, Header, IrisFit
-from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.common.anatomy import IRIS_RADIUS_MM, LIMBUS_DEPTH_MM
 from services.common.geometry import (
     FloatArray,
     Intrinsics,
@@ -33,7 +33,7 @@ from services.pose.core import (
 from services.pose.node import PoseNode
 
 CAM = Intrinsics(1920, 1080, 1400.0, 1400.0, 959.5, 539.5)
-DEPTH = math.sqrt(EYEBALL_RADIUS_MM**2 - IRIS_RADIUS_MM**2)
+DEPTH = LIMBUS_DEPTH_MM
 FRAME_NS = 33_333_333
 T0_NS = 5_000_000_000
 BALL = np.array([40.0, -20.0, 0.0])  # the eyeball centre in the base frame

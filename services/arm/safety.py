@@ -13,10 +13,8 @@ import numpy as np
 from schemas.eye import EyePose
 from services.arm.config import ArmConfig
 from services.arm.core import EyeInBase, FloatArray, axis_tilt, in_box
-from services.common.anatomy import EYEBALL_RADIUS_MM, IRIS_RADIUS_MM
+from services.common.anatomy import LIMBUS_DEPTH_MM
 from services.common.transforms import is_finite_pose, pose_delta
-
-LIMBUS_DEPTH_MM = math.sqrt(EYEBALL_RADIUS_MM**2 - IRIS_RADIUS_MM**2)
 
 NOT_ENABLED = "not_enabled"
 ESTOP = "estop"

@@ -5,9 +5,13 @@ The eyeball centre lies ``sqrt(EYEBALL_RADIUS_MM^2 - IRIS_RADIUS_MM^2)`` (about 
 
 from __future__ import annotations
 
+import math
+
 #: iris (limbus) radius of the eye model, 11.8 mm across: the pose stage's default for the paper's setup
 IRIS_RADIUS_MM = 5.9
 #: eyeball radius of the eye model (a 24 mm eyeball); with the iris radius it places the eyeball centre
 EYEBALL_RADIUS_MM = 12.0
+#: how far the eyeball centre lies behind the iris centre, along the gaze normal (10.45 mm)
+LIMBUS_DEPTH_MM = math.sqrt(EYEBALL_RADIUS_MM**2 - IRIS_RADIUS_MM**2)
 #: camera-to-iris distance the arm holds on the gaze axis (the paper's arm reached 209.36 mm mean, 206-213 mm)
 STANDOFF_MM = 210.0

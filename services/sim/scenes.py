@@ -30,8 +30,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from services.common.anatomy import EYEBALL_RADIUS_MM as DEFAULT_EYEBALL_RADIUS_MM
-from services.common.anatomy import IRIS_RADIUS_MM as DEFAULT_IRIS_RADIUS_MM
+from services.common.anatomy import IRIS_RADIUS_MM, LIMBUS_DEPTH_MM, STANDOFF_MM
 from services.common.geometry import Intrinsics
 from services.common.transforms import rot_x, rot_y, rotation_between
 from services.sim.appearance import (
@@ -67,7 +66,6 @@ F64 = NDArray[np.float64]
 FPS = 30.0
 PAPER_FRAMES = 300
 FX_1080 = 1400.0  # focal length (px) of the 1920x1080 camera; other sizes keep its horizontal field of view
-LIMBUS_DEPTH_MM = math.sqrt(DEFAULT_EYEBALL_RADIUS_MM**2 - DEFAULT_IRIS_RADIUS_MM**2)
 FACING = np.array([0.0, 0.0, -1.0])
 OVERHEAD_LIGHT = Light(direction=(0.1, -0.5, -1.0), intensity=0.65, specular=230.0, spec_width=0.03)
 
@@ -366,7 +364,7 @@ def _lidsoff1080() -> Scene:
 # The surgical microscope and mono NIR eye cameras (services.sim.domains): what the detector meets on real data.
 
 SURGERY_CENTER = np.array([6.0, -4.0, 51.0 + LIMBUS_DEPTH_MM])  # iris ~324 px (30 % of 1080) across at fx 1400
-SURGERY_PUPIL_MM = 0.65 * DEFAULT_IRIS_RADIUS_MM  # dilated
+SURGERY_PUPIL_MM = 0.65 * IRIS_RADIUS_MM  # dilated
 
 
 def _surgery_appearance(seed: int, look: Look) -> Callable[[Textures, float, Intrinsics], Appearance]:
@@ -376,7 +374,7 @@ def _surgery_appearance(seed: int, look: Look) -> Callable[[Textures, float, Int
     def appearance(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
         uv = camera.project(SURGERY_CENTER[None, :] - np.array([[0.0, 0.0, LIMBUS_DEPTH_MM]]))[0]
         c = (float(uv[0]), float(uv[1]))
-        r_px = camera.fx * DEFAULT_IRIS_RADIUS_MM / 51.0
+        r_px = camera.fx * IRIS_RADIUS_MM / 51.0
         scale = float(min(camera.width, camera.height))
         rng = np.random.default_rng([seed, 1])
         wobble = 0.04 * r_px * math.sin(2.0 * math.pi * t)
@@ -443,7 +441,7 @@ def _nir384() -> Scene:
 # ------------------------------------------------------------------------------------- closed-loop arm scenarios
 
 ARM_FPS = 20.0
-ARM_STANDOFF_MM = 210.0
+ARM_STANDOFF_MM = STANDOFF_MM  # the arm holds the camera at the stand-off
 #: 640x480 with a long lens: the iris is ~84 px across at the 210 mm stand-off (see ``arm_camera``)
 ARM_FX = 1500.0
 
