@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,9 +18,8 @@ from irisnav.bench.stats import pct
 from irisnav.graph import load_graph
 from irisnav.launcher import Supervisor
 from services.common.bus import zenoh_config
-from services.common.errors import BadInput
 from services.common.geometry import angle_between_deg
-from services.common.run import setup_logging
+from services.common.run import service_main
 from services.common.topics import Keys
 
 log = logging.getLogger("irisnav.demo")
@@ -86,14 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging("demo", args.verbose)
-    try:
-        graph = load_graph(args.graph, "one machine")
-    except BadInput as exc:
-        log.error("%s", exc)
-        return 2
+def body(args: argparse.Namespace) -> int:
+    graph = load_graph(args.graph, "one machine")
     for proc in graph.process:
         if proc.name == "recorder":
             proc.args = with_option(with_option(proc.args, "--rrd", args.rrd), "--mcap", args.mcap)
@@ -103,8 +95,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             log.info("replacing the previous demo's %s", path)
             Path(path).unlink()
     sup = Supervisor(graph, Path(args.log_dir))
-    signal.signal(signal.SIGINT, lambda *_: sup.stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: sup.stop.set())
+    sup.stop_on_signals()
     summary = Summary()
     keys = Keys(graph.cell, graph.camera)
     log.info("running %s for %.0f s (process logs in %s)", args.graph, args.duration, args.log_dir)
@@ -127,3 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if Path(args.rrd).exists():
         print(f"open it with: rerun {args.rrd}")
     return rc
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return service_main("demo", body, build_parser(), argv, interrupt_is_stop=False)

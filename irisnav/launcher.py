@@ -21,8 +21,7 @@ import zenoh
 
 from irisnav.graph import Graph, ServiceSpec, load_graph
 from services.common.bus import zenoh_config
-from services.common.errors import BadInput
-from services.common.run import setup_logging
+from services.common.run import service_main
 from services.common.topics import Keys
 
 log = logging.getLogger("irisnav.up")
@@ -157,6 +156,15 @@ class Supervisor:
             self.stop.wait(0.1)
         return 0
 
+    def stop_on_signals(self) -> None:
+        """SIGINT and SIGTERM end :meth:`run` in order, as its ``stop`` does (call from the main thread)."""
+
+        def on_signal(_s: int, _f: object) -> None:
+            self.stop.set()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+
     def shutdown(self, grace_s: float = 5.0) -> None:
         """SIGTERM every child we started (by PID), then SIGKILL what is left after ``grace_s``."""
         self.stop.set()  # what follows is an orderly stop: lost liveliness is expected now
@@ -186,19 +194,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging("up", args.verbose)
-    try:
-        graph = load_graph(args.graph, "one machine", router=args.router)
-    except BadInput as exc:
-        log.error("%s", exc)
-        return 2
+def body(args: argparse.Namespace) -> int:
+    graph = load_graph(args.graph, "one machine", router=args.router)
     sup = Supervisor(graph, Path(args.log_dir) if args.log_dir else None)
-
-    def on_signal(_s: int, _f: object) -> None:
-        sup.stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    sup.stop_on_signals()
     return sup.run(args.duration)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return service_main("up", body, build_parser(), argv, interrupt_is_stop=False)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import tempfile
 import threading
 import time
@@ -36,7 +35,7 @@ from services.capture.sources import open_source
 from services.common.anatomy import IRIS_RADIUS_MM
 from services.common.bus import zenoh_config
 from services.common.errors import BadInput
-from services.common.run import setup_logging
+from services.common.run import service_main
 from services.common.settings import load_settings
 from services.common.topics import Keys
 from services.detect.config import DetectConfig
@@ -45,8 +44,6 @@ from services.fit.config import FitConfig
 from services.fit.node import FitNode
 from services.pose.config import PoseConfig
 from services.pose.node import PoseNode
-
-log = logging.getLogger("irisnav.track")
 
 
 def eye_line(eye: EyePose) -> dict[str, Any]:
@@ -176,28 +173,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging("track", args.verbose)
-    try:
-        if not args.video.is_file():
-            raise BadInput(f"video file {args.video} does not exist")
-        if args.record and args.mode != "pipeline":
-            raise BadInput("--record needs --mode pipeline")
-        total = frame_count(args.video)
-        progress = Progress(total, f"track {args.video.name}")
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(prefix="irisnav-track-") as tmp, args.out.open("w") as out:
-            if args.mode == "inproc":
-                lines = track_inproc(args.video, args.camera, args.iris_radius_mm, args.config, args.model)
-            else:
-                lines = track_pipeline(args.video, args.camera, args.iris_radius_mm, args.config, args.model,
-                                       args.record, Path(tmp))
-            for line in lines:
-                out.write(json.dumps(line) + "\n")
-                progress.update()
-        progress.close()
-    except BadInput as exc:
-        log.error("%s", exc)
-        return 2
+def body(args: argparse.Namespace) -> int:
+    if not args.video.is_file():
+        raise BadInput(f"video file {args.video} does not exist")
+    if args.record and args.mode != "pipeline":
+        raise BadInput("--record needs --mode pipeline")
+    total = frame_count(args.video)
+    progress = Progress(total, f"track {args.video.name}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="irisnav-track-") as tmp, args.out.open("w") as out:
+        if args.mode == "inproc":
+            lines = track_inproc(args.video, args.camera, args.iris_radius_mm, args.config, args.model)
+        else:
+            lines = track_pipeline(args.video, args.camera, args.iris_radius_mm, args.config, args.model,
+                                   args.record, Path(tmp))
+        for line in lines:
+            out.write(json.dumps(line) + "\n")
+            progress.update()
+    progress.close()
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return service_main("track", body, build_parser(), argv, interrupt_is_stop=False)

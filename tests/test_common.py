@@ -116,3 +116,21 @@ def test_capture_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="source"):
         msgspec.convert({"source": "nothing"}, CaptureConfig).validate()
     assert json.loads(msgspec.json.encode(CaptureConfig()))["transport"] == "raw"
+
+
+def test_service_main_bad_input_is_status_2_and_ctrl_c_a_clean_stop_unless_a_tool_keeps_it() -> None:
+    import argparse
+
+    from services.common.run import service_main
+
+    def interrupted(_args: argparse.Namespace) -> int:
+        raise KeyboardInterrupt
+
+    def bad(_args: argparse.Namespace) -> int:
+        raise BadInput("no such file")
+
+    parser = argparse.ArgumentParser()
+    assert service_main("t", bad, parser, []) == BadInput.exit_code
+    assert service_main("t", interrupted, parser, []) == 0
+    with pytest.raises(KeyboardInterrupt):
+        service_main("t", interrupted, parser, [], interrupt_is_stop=False)

@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from contextlib import nullcontext
 
 from schemas import DecodeError
 from services.common.bus import add_bus_args, decode_for_topic
@@ -28,9 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def body(args: argparse.Namespace) -> int:
-    out = sys.stdout if args.out == "-" else open(args.out, "w")  # noqa: SIM115
     n = 0
-    with open_service("sink", args) as svc:
+    with (nullcontext(sys.stdout) if args.out == "-" else open(args.out, "w") as out,
+          open_service("sink", args) as svc):
         for t in args.topic:
             svc.subscribe(t, args.policy, maxlen=100_000)
         svc.ready()
@@ -51,8 +52,6 @@ def body(args: argparse.Namespace) -> int:
             out.flush()
             n += 1
         svc.log.info("recorded %d messages; counters %s", n, svc.all_counters())
-    if out is not sys.stdout:
-        out.close()
     return 0
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Sequence
+from contextlib import closing
 from pathlib import Path
 
 from schemas import ArmState, CameraCalibration
@@ -123,19 +124,16 @@ def body(args: argparse.Namespace) -> int:
     names = ("source", "calibration", "rate", "ack", "ack_timeout_s", "frames", "loop", "transport", "jpeg_quality",
              "wait_match_s", "wait_alive", "stamp", "pixel_format")
     cfg = stage_settings(CaptureConfig, args, "capture", {k: getattr(args, k) for k in names})
-    source = open_source(cfg.source)
-    if cfg.ack and isinstance(source, ArmFollower):
-        source.close()
-        raise BadInput("--ack cannot be used with a closed-loop source (synthetic-arm:...), which follows arm/state")
-    calibration = load_calibration(cfg.calibration) if cfg.calibration else source.calibration
-    try:
+    with closing(open_source(cfg.source)) as source:
+        if cfg.ack and isinstance(source, ArmFollower):
+            raise BadInput("--ack cannot be used with a closed-loop source (synthetic-arm:...), "
+                           "which follows arm/state")
+        calibration = load_calibration(cfg.calibration) if cfg.calibration else source.calibration
         node = CaptureNode(cfg, calibration)
         with open_service("capture", args) as svc:
             if calibration is None:
                 svc.log.warning("no calibration for %s: pose cannot be estimated downstream", source.name)
             stream(svc, cfg, source, node)
-    finally:
-        source.close()
     return 0
 
 

@@ -245,8 +245,11 @@ def publish_traced(svc: Service, stage: str, outs: Sequence[tuple[str, Message]]
 
 
 def service_main(name: str, body: Callable[[argparse.Namespace], int | None],
-                 parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> int:
-    """Parse args, set up logging, run ``body``; a BadInput is one clear line and exit status 2."""
+                 parser: argparse.ArgumentParser, argv: Sequence[str] | None = None, *,
+                 interrupt_is_stop: bool = True) -> int:
+    """Parse args, set up logging, run ``body``; a BadInput is one clear line and exit status 2.
+    A KeyboardInterrupt (Ctrl-C) is a clean stop, status 0, unless ``interrupt_is_stop`` is False:
+    then it goes on up as Python's own (a one-shot tool, or one that handles SIGINT itself)."""
     args = parser.parse_args(argv)
     log = setup_logging(name, getattr(args, "verbose", False))
     try:
@@ -255,4 +258,6 @@ def service_main(name: str, body: Callable[[argparse.Namespace], int | None],
         log.error("%s", exc)
         return BadInput.exit_code
     except KeyboardInterrupt:
+        if not interrupt_is_stop:
+            raise
         return 0

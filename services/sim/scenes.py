@@ -226,6 +226,19 @@ def _offcentre(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
     return paper_lighting(textures, t, camera, blur_sigma_px=0.5)
 
 
+def _point(v: F64) -> tuple[float, float, float]:
+    """A 3-vector as the scene's (x, y, z) tuple."""
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _figure_eight1080(name: str, description: str, center: F64, turn_deg: tuple[float, float], look: Look,
+                      appearance: Callable[[Textures, float, Intrinsics], Appearance], seed: int) -> Scene:
+    """A 1920x1080 scene whose eyeball sits at ``center`` (mm, off the optical axis), its gaze in a figure of eight
+    of ``turn_deg`` (yaw, pitch) around the direction to the camera."""
+    return Scene(name, description, camera_for(1920, 1080), _point(center), figure_eight(center, *turn_deg), look,
+                 appearance, seed=seed)
+
+
 def _eyeball_at(distance_mm: float) -> tuple[float, float, float]:
     """Eyeball centre on the optical axis, with the iris ``distance_mm`` from the camera when facing it."""
     return (0.0, 0.0, distance_mm + LIMBUS_DEPTH_MM)
@@ -269,10 +282,9 @@ def _eyelids720() -> Scene:
 
 
 def _offcentre1080() -> Scene:
-    return Scene("offcentre1080", "1920x1080, eye off the optical axis, gaze in a figure of eight up to 40 deg",
-                 camera_for(1920, 1080), tuple(OFFCENTRE_CENTER.tolist()),  # type: ignore[arg-type]
-                 figure_eight(OFFCENTRE_CENTER, 36.0, 18.0), Look(iris_color=IRIS_COLORS["blue"]), _offcentre,
-                 seed=1083)
+    return _figure_eight1080("offcentre1080", "1920x1080, eye off the optical axis, gaze in a figure of eight up to "
+                             "40 deg", OFFCENTRE_CENTER, (36.0, 18.0), Look(iris_color=IRIS_COLORS["blue"]), _offcentre,
+                             1083)
 
 
 def _darkiris720() -> Scene:
@@ -341,10 +353,9 @@ def _pitch40_1280() -> Scene:
 
 
 def _far1080() -> Scene:
-    return Scene("far1080", "check: 1920x1080, a far, off-axis eye (iris ~60 px across), slightly blurred",
-                 camera_for(1920, 1080), tuple(FAR_CENTER.tolist()),  # type: ignore[arg-type]
-                 figure_eight(FAR_CENTER, 30.0, 15.0), Look(iris_color=IRIS_COLORS["light_blue"]), _far_blur,
-                 seed=1085)
+    return _figure_eight1080("far1080", "check: 1920x1080, a far, off-axis eye (iris ~60 px across), slightly "
+                             "blurred", FAR_CENTER, (30.0, 15.0), Look(iris_color=IRIS_COLORS["light_blue"]), _far_blur,
+                             1085)
 
 
 def _glare720() -> Scene:
@@ -355,9 +366,8 @@ def _glare720() -> Scene:
 
 def _lidsoff1080() -> Scene:
     look = Look(iris_color=IRIS_COLORS["hazel"], backdrop="skin", backdrop_color=BACKDROP_COLORS["skin_light"])
-    return Scene("lidsoff1080", "check: 1920x1080, off-axis eye behind tilted eyelids with a strong shadow sweeping "
-                 "across", camera_for(1920, 1080), tuple(LIDS_CENTER.tolist()),  # type: ignore[arg-type]
-                 figure_eight(LIDS_CENTER, 30.0, 12.0), look, _lids_shadow, seed=1086)
+    return _figure_eight1080("lidsoff1080", "check: 1920x1080, off-axis eye behind tilted eyelids with a strong "
+                             "shadow sweeping across", LIDS_CENTER, (30.0, 12.0), look, _lids_shadow, 1086)
 
 
 # ------------------------------------------------------------------------------------------- other domains
@@ -403,7 +413,7 @@ def _surgery1080() -> Scene:
     return Scene("surgery1080", "1920x1080 surgical microscope view: dilated pupil, red vessel-rich sclera inside a "
                  "speculum, drape, swab and knife over the limbus, ring and spot reflections, vignetting; iris ~30 "
                  "% of the frame height, slow small eye motion", camera_for(1920, 1080),
-                 tuple(SURGERY_CENTER.tolist()), gaze,  # type: ignore[arg-type]
+                 _point(SURGERY_CENTER), gaze,
                  look, _surgery_appearance(seed, look), seed=seed,
                  pupil_radius_mm=lambda t: SURGERY_PUPIL_MM + 0.1 * math.sin(2.0 * math.pi * t))
 
@@ -433,7 +443,7 @@ def _nir384() -> Scene:
 
     return Scene("nir384", "384x288 mono NIR eye camera: grey textured iris brighter than in visible light, dark "
                  "pupil, weak sclera contrast, bright skin, dark lashes, LED glints, off-axis view, eyelids over the "
-                 "limbus", camera_for(384, 288), tuple(NIR_CENTER.tolist()), gaze,  # type: ignore[arg-type]
+                 "limbus", camera_for(384, 288), _point(NIR_CENTER), gaze,
                  nir_look(np.random.default_rng([seed, 0])), _nir_appearance(seed), seed=seed,
                  pupil_radius_mm=lambda t: 2.6 + 0.4 * math.sin(2.0 * math.pi * t))
 
