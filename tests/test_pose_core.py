@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -28,6 +29,7 @@ from services.pose.core import (
     Candidates,
     Choice,
     CirclePose,
+    EyeballParams,
     FilterParams,
     PoseError,
     PoseFilterState,
@@ -517,12 +519,13 @@ def test_ambiguity_history_expires() -> None:
     s = cam.project(c - DEPTH * n)[0]
     ch, state = track_ambiguity(None, cands, (float(s[0]), float(s[1])), cam.K, e.a, 0.0, AmbiguityParams())
     assert (ch.rule, ch.index) == ("sclera", truth_i) and isinstance(state, AmbiguityState)
-    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.1, AmbiguityParams())
-    assert (ch.rule, ch.index) == ("continuity", truth_i)
+    assert state.eyeball is None  # one frame: no track to be steady on yet, nothing learnt
+    ch, state = track_ambiguity(state, cands, None, cam.K, e.a, 0.1, AmbiguityParams())
+    assert (ch.rule, ch.index) == ("continuity", truth_i) and state.eyeball is not None  # a steady sure frame
     # past timeout_s the tracks' history is gone, but the tracked eyeball centre outlives it (memory_s: a blink)
-    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.6, AmbiguityParams())
+    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.7, AmbiguityParams())
     assert (ch.rule, ch.index) == ("none", truth_i) and ch.margin > 0.0
-    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 6.0, AmbiguityParams())  # > memory_s too
+    ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 6.1, AmbiguityParams())  # > memory_s too
     assert (ch.rule, ch.index, ch.margin) == ("none", 0, 0.0)
 
 
@@ -538,3 +541,35 @@ def test_fast_frontal_crossing_keeps_the_true_track(frames: int) -> None:
         rows = sweep_through_frontal(CAM_360, frames, sclera_error_px=2.0, toward_wrong=False, seed=seed,
                                      distance_mm=50.0, ellipse_noise_px=0.05)
         assert max(err for _, err, _ in rows) < 5.0, (seed, [round(err, 1) for _, err, _ in rows])
+
+
+def test_a_frame_whose_centre_jumped_teaches_the_tracked_eyeball_nothing() -> None:
+    """A lid opening over the limbus gives one flattened, confident-looking ellipse: its implied eyeball centre
+    jumps from where the track had it. It must not move the tracked centre (one sample with a small variance
+    moved it 0.76 mm in the closed loop: a steady 4-5 deg gaze error after a blink); steady frames keep teaching."""
+    cam = CAM_1080
+    c, n = point_at_pixel(cam, 800.0, 300.0, 100.0), tilted_normal(25, 200)
+    sclera = cam.project(c - DEPTH * n)[0]
+    s = (float(sclera[0]), float(sclera[1]))
+    # a centre whose variance grows fast (a moving head), so the gate alone lets the jumped sample in
+    p = AmbiguityParams(ball=EyeballParams(process_mm2_s=3.0))
+    state = None
+    for k in range(10):
+        cands = exact_pose(image_of(cam, c, n), cam.K, R_IRIS)
+        _, state = track_ambiguity(state, cands, s, cam.K, 60.0, 0.033 * k, p)
+    assert state is not None and state.eyeball is not None
+    before = state.eyeball
+    assert float(np.linalg.norm(before.center - (c - DEPTH * n))) < 0.05
+    bad_n = tilted_normal(35, 200)  # the same centre, 10 deg more tilted: the eyeball 1.8 mm off
+    cands = exact_pose(image_of(cam, c, bad_n), cam.K, R_IRIS)
+    _, unsteady = track_ambiguity(state, cands, s, cam.K, 60.0, 0.33, replace(p, eyeball_update_step_mm=100.0))
+    assert unsteady.eyeball is not None and float(np.linalg.norm(unsteady.eyeball.center - before.center)) > 0.3
+    _, state = track_ambiguity(state, cands, s, cam.K, 60.0, 0.33, p)
+    assert state.eyeball is not None and np.allclose(state.eyeball.center, before.center)
+    after = state.eyeball
+    assert after.var > before.var  # nothing learnt, only the process noise
+    # once the track is steady again (its rate after the jump fades within a few frames) it learns again
+    for k in range(10):
+        cands = exact_pose(image_of(cam, c, n), cam.K, R_IRIS)
+        _, state = track_ambiguity(state, cands, s, cam.K, 60.0, 0.4 + 0.033 * k, p)
+    assert state.eyeball is not None and state.eyeball.var < after.var  # unlearnt, it would have grown by 1 mm^2

@@ -180,7 +180,8 @@ def _node(**cfg: object) -> PoseNode:
 
 def _run_facing(node: PoseNode, frames: int, seed: int, noise_px: float) -> list[float]:
     """1 s seen 12 deg obliquely while the camera swings around the eye, then the camera faces the eye's gaze
-    (within 1 deg) while the eye turns slowly about x by +-4 deg: the gaze errors of the frontal part."""
+    (within 1 deg) while the eye turns slowly about x by +-4 deg: the gaze errors of the frontal part (of the
+    frames published tracked: a coin flip between far-apart candidates is published untracked.ambiguous)."""
     rng = np.random.default_rng(seed)
     errors = []
     for i in range(frames):
@@ -190,7 +191,7 @@ def _run_facing(node: PoseNode, frames: int, seed: int, noise_px: float) -> list
         T = _camera_facing(g, 210.0, off, roll_deg=0.3 * i)
         node.handle("arm/state", _arm_state(i, T), now_ns=0)
         pose = _eye(node, _fit(i, T, g, rng, noise_px))
-        if i >= 40:
+        if i >= 40 and pose.tracked:
             errors.append(_error_deg(pose, T, g))
     return errors
 
@@ -198,7 +199,11 @@ def _run_facing(node: PoseNode, frames: int, seed: int, noise_px: float) -> list
 def test_near_frontal_the_fused_gaze_beats_the_ellipse_normal_alone() -> None:
     fused_node = _node()
     fused = _run_facing(fused_node, 240, seed=3, noise_px=0.1)
-    alone = _run_facing(_node(gaze_fusion=False), 240, seed=3, noise_px=0.1)
+    alone_node = _node(gaze_fusion=False)
+    alone = _run_facing(alone_node, 240, seed=3, noise_px=0.1)
+    assert len(fused) == 200 and fused_node.counters["untracked.ambiguous"] == 0
+    # the ellipse alone cannot tell a few of its head-on candidates apart (14 deg apart, 3.4 deg sigma): lost
+    assert 0 < alone_node.counters["untracked.ambiguous"] < 40 and len(alone) >= 160
     assert fused_node.counters["gaze.fused"] >= 230 and fused_node.counters["gaze.disagree"] == 0
     assert fused_node.counters["world_changed"] == 0
     # 0.1 px on the axes of a 39 px iris: the ellipse alone is 6.5 deg off at p95 head-on, fused 0.6 deg
@@ -277,3 +282,26 @@ def test_an_outlying_sample_is_left_out_until_they_keep_coming() -> None:
     assert out is not None and np.allclose(out.center, far.center) and out.outliers == 0
     near = update_eyeball(ball, Eyeball(np.array([0.1, 0.0, 0.0]), 0.01, 0.0), 0.1, p)
     assert near is not None and near.center[0] == pytest.approx(0.05) and near.outliers == 0
+
+
+def test_scattered_outliers_never_replace_the_tracked_centre() -> None:
+    """A blink or an instrument across the limbus: mis-fits in a row that disagree with each other as much as with
+    the tracked centre leave it where it is; only outliers that agree with each other start it anew."""
+    p = EyeballParams(process_mm2_s=0.0)
+    ball = Eyeball(np.zeros(3), 0.01, 0.0)
+    out: Eyeball | None = ball
+    for k in range(3 * p.outlier_reset):  # each 5 mm off, each in another direction
+        angle = 2.0 * math.pi * k / 7.0
+        sample = Eyeball(np.array([5.0 * math.cos(angle), 5.0 * math.sin(angle), 0.0]), 0.01, 0.0)
+        out = update_eyeball(out, sample, 0.1 * (k + 1), p)
+        assert out is not None and np.allclose(out.center, 0.0), k
+    assert out is not None and out.outliers < p.outlier_reset
+    # outliers that agree with each other (the head moved 5 mm) take over after outlier_reset of them, averaged
+    for k in range(p.outlier_reset):
+        sample = Eyeball(np.array([0.0, 5.0 + (0.1 if k % 2 else -0.1), 0.0]), 0.01, 0.0)
+        out = update_eyeball(out, sample, 2.0 + 0.1 * k, p)
+        assert out is not None
+        if k < p.outlier_reset - 1:
+            assert np.allclose(out.center, 0.0), k
+    assert out is not None and out.center[1] == pytest.approx(5.0, abs=0.05) and out.outliers == 0
+    assert out.var < 0.01  # the run's samples were folded together, not just the last one kept

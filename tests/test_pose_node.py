@@ -209,8 +209,12 @@ def test_bad_sclera_is_ignored_and_counted() -> None:
     node.handle("camera_info", calibration(), now_ns=0)
     msg = msgspec.structs.replace(fit_for(1, EYEBALL, gaze(20.0, 20.0)), sclera_center_px=(float("nan"), 3.0))
     pose = one_eye(node, msg)
-    assert pose.tracked and pose.ambiguity == "none"
-    assert node.counters["rejected.bad_sclera"] == 1
+    # without a sclera centre nothing tells the two oblique candidates apart: a coin flip, published untracked
+    assert not pose.tracked and pose.iris is not None and pose.ambiguity == "none"
+    assert node.counters["rejected.bad_sclera"] == 1 and node.counters["untracked.ambiguous"] == 1
+    # looking into the camera the two candidates meet and the pick does not matter: tracked without a sclera
+    msg = msgspec.structs.replace(fit_for(2, EYEBALL, -EYEBALL / np.linalg.norm(EYEBALL)), sclera_center_px=None)
+    assert one_eye(node, msg).tracked
 
 
 @pytest.mark.parametrize(

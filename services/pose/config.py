@@ -33,9 +33,12 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       (interpolated between reports at most this far apart, or the nearest this near); the eyeball centre is
       tracked in the base frame, where it stays put while the arm moves the camera (in the camera's own frame
       when no arm reports: a fixed camera). A change between the two frames restarts the history.
-    - ``eyeball_update_apart_mm`` / ``eyeball_process_mm2_s``: the tracked eyeball centre learns from sure choices
-      in oblique views (the two candidates' centres at least ``eyeball_update_apart_mm`` apart; not frontal ones,
-      where it decides the pick itself); its variance grows by ``eyeball_process_mm2_s`` per second unobserved.
+    - ``eyeball_update_apart_mm`` / ``eyeball_update_step_mm`` / ``eyeball_process_mm2_s``: the tracked eyeball
+      centre learns from sure choices in oblique views (the two candidates' centres at least
+      ``eyeball_update_apart_mm`` apart; not frontal ones, where it decides the pick itself) whose chosen centre
+      stayed within ``eyeball_update_step_mm`` (or two of its sigmas) of where its track predicted it (not from a
+      lid closing or opening over the limbus); its variance grows by ``eyeball_process_mm2_s`` per second
+      unobserved.
     - ``gaze_fusion`` / ``ellipse_axis_sigma_px`` / ``iris_center_sigma_mm`` / ``gaze_gate_sigmas`` /
       ``gaze_gate_floor_deg``: the reported normal fuses the ellipse's normal (its expected error follows from how
       well the fit knows the ellipse's axes: from its residual and inlier count, at least
@@ -48,6 +51,11 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       untracked (``untracked.low_confidence``). Off (0) by default: the fit's own gate is calibrated on real
       images, and the product's other factors fall on real fits that are right (0.1 lost 22 of 25 right
       surgery frames); the arm applies its own ``min_confidence``.
+    - ``min_ambiguity_margin``: a pick of the two candidates less sure than this (``Choice.margin``, 0 = a coin
+      flip, 0.5 = 3 to 1) is published untracked (``untracked.ambiguous``) where the other pick would move the
+      reported gaze by ``max(frontal_deg, 3 gaze_sigma_deg)`` or more (``core.other_pick_deg``): with a static eye
+      and camera nothing but the sclera box tells the two gazes apart, and lids or the eye opening's aperture can
+      put its centre between the two candidates' (lost rather than a coin flip the arm would follow).
     - ``undistort``: map the ellipse and sclera centre through the calibration's distortion first
       (turn off if the fit stage already publishes undistorted pixels).
     - ``min_minor_px`` / ``max_tilt_deg`` / ``max_outside_px``: input sanity limits: smallest usable
@@ -74,8 +82,10 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     filter_reset_jump_deg: float = 20.0
     consistency_mm: float = 2.0
     min_confidence: float = 0.0
+    min_ambiguity_margin: float = 0.5
     camera_pose_max_gap_ms: float = 100.0
     eyeball_update_apart_mm: float = 2.0
+    eyeball_update_step_mm: float = 1.0
     eyeball_process_mm2_s: float = 0.005
     gaze_fusion: bool = True
     ellipse_axis_sigma_px: float = 0.2
@@ -102,7 +112,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         )
         check_numbers(self, positive, lambda v: v > 0, "{name}: {value!r} must be positive")
         check_numbers(self, ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",
-                             "eyeball_update_apart_mm", "eyeball_process_mm2_s", "gaze_gate_floor_deg"),
+                             "eyeball_update_apart_mm", "eyeball_update_step_mm", "eyeball_process_mm2_s",
+                             "gaze_gate_floor_deg"),
                       lambda v: v >= 0, "{name}: {value!r} must be >= 0")
         check_number("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
                      f"{{name}}: {{value!r}} must exceed iris_radius_mm={self.iris_radius_mm}")
@@ -111,6 +122,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                       "{name}: {value!r} must be positive")
         check_number("ambiguity_memory", self.ambiguity_memory, lambda v: 0 < v <= 1,
                      "{name}: {value!r} must be in (0, 1]")
+        check_number("min_ambiguity_margin", self.min_ambiguity_margin, lambda v: 0 <= v <= 1,
+                     "{name}: {value!r} must be in [0, 1]")
 
     def ambiguity_params(self) -> AmbiguityParams:
         return AmbiguityParams(
@@ -118,7 +131,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             frontal_deg=self.frontal_deg, min_separation_px=self.min_separation_px,
             sclera_sigma_frac=self.sclera_sigma_frac, evidence_clip=self.ambiguity_evidence_clip,
             memory=self.ambiguity_memory, timeout_s=self.continuity_timeout_s,
-            eyeball_update_apart_mm=self.eyeball_update_apart_mm, ball=self.eyeball_params(),
+            eyeball_update_apart_mm=self.eyeball_update_apart_mm,
+            eyeball_update_step_mm=self.eyeball_update_step_mm, ball=self.eyeball_params(),
         )
 
     def eyeball_params(self) -> EyeballParams:

@@ -262,8 +262,9 @@ class EyeballParams:
     direction from the tracked centre are fused only when they agree within this many combined sigmas (plus
     ``gate_floor_deg``), else the normal alone is used and the confidence says so; ``outlier_sigmas`` /
     ``outlier_floor_mm``: a sample that far from the tracked centre is left out, unless ``outlier_reset`` in a row
-    are (then the tracked centre was wrong and the sample starts it anew); ``memory_s``: the centre outlives
-    the ambiguity's own history (a blink, an instrument across the eye) by this long, then is forgotten."""
+    are and agree with each other (then the tracked centre was wrong and they start it anew); ``memory_s``: the
+    centre outlives the ambiguity's own history (a blink, an instrument across the eye) by this long, then
+    is forgotten."""
 
     process_mm2_s: float = 0.005
     axis_sigma_px: float = 0.2
@@ -279,35 +280,54 @@ class EyeballParams:
 
 @dataclass(frozen=True)
 class Eyeball:
-    """An eyeball centre in the world frame (mm), its variance (mm^2), when it was last updated (s), and how many
-    samples in a row it has left out as outliers."""
+    """An eyeball centre in the world frame (mm), its variance (mm^2), when it was last updated (s), how many
+    samples in a row it has left out as outliers, and those outliers' own running estimate (``pending``: where the
+    centre is if they are right)."""
 
     center: FloatArray
     var: float
     t_s: float
     outliers: int = 0
+    pending: Eyeball | None = None
 
     def at(self, t_s: float, p: EyeballParams) -> Eyeball:
         """The centre as expected at ``t_s``: where it was, its variance grown by the process noise."""
-        return Eyeball(self.center, self.var + p.process_mm2_s * max(0.0, t_s - self.t_s), t_s, self.outliers)
+        return Eyeball(self.center, self.var + p.process_mm2_s * max(0.0, t_s - self.t_s), t_s, self.outliers,
+                       self.pending)
+
+
+def _agrees(a: Eyeball, b: Eyeball, p: EyeballParams) -> bool:
+    """Two centres within ``outlier_sigmas`` combined sigmas plus ``outlier_floor_mm`` of each other."""
+    return float(np.linalg.norm(a.center - b.center)) <= \
+        p.outlier_sigmas * math.sqrt(a.var + b.var) + p.outlier_floor_mm
+
+
+def _fold(prior: Eyeball, sample: Eyeball, t_s: float) -> Eyeball:
+    """The Kalman update of a centre that stays put by one sample."""
+    gain = prior.var / (prior.var + sample.var)
+    return Eyeball(prior.center + gain * (sample.center - prior.center), (1.0 - gain) * prior.var, t_s)
 
 
 def update_eyeball(ball: Eyeball | None, sample: Eyeball | None, t_s: float, p: EyeballParams) -> Eyeball | None:
     """Fold a sample into the tracked centre (a Kalman update of a point that stays put, up to process noise); a
     sample farther than ``outlier_sigmas`` combined sigmas plus ``outlier_floor_mm`` from it (a mis-fit, a lid
-    over the limbus) is left out."""
+    over the limbus) is left out. The centre starts anew only from ``outlier_reset`` outliers in a row that agree
+    with each other (the head moved, or the tracked centre came from a wrong pick): the scattered mis-fits of a
+    blink or an instrument crossing the limbus never replace it."""
     if sample is None:
         return ball
     if ball is None:
         return sample
     prior = ball.at(t_s, p)
-    if float(np.linalg.norm(sample.center - prior.center)) > \
-            p.outlier_sigmas * math.sqrt(prior.var + sample.var) + p.outlier_floor_mm:
-        if prior.outliers + 1 >= p.outlier_reset:  # they keep disagreeing: the tracked centre was the wrong one
-            return sample
-        return Eyeball(prior.center, prior.var, t_s, prior.outliers + 1)
-    gain = prior.var / (prior.var + sample.var)
-    return Eyeball(prior.center + gain * (sample.center - prior.center), (1.0 - gain) * prior.var, t_s)
+    if _agrees(prior, sample, p):
+        return _fold(prior, sample, t_s)
+    pending = prior.pending.at(t_s, p) if prior.pending is not None else None
+    if pending is None or not _agrees(pending, sample, p):
+        return Eyeball(prior.center, prior.var, t_s, 1, sample)  # a new run of outliers
+    pending = _fold(pending, sample, t_s)
+    if prior.outliers + 1 >= p.outlier_reset:  # they keep agreeing with each other, not with it: it was wrong
+        return pending
+    return Eyeball(prior.center, prior.var, t_s, prior.outliers + 1, pending)
 
 
 @dataclass(frozen=True)
@@ -353,6 +373,14 @@ def fuse_gaze(center_cam: FloatArray, normal_cam: FloatArray, a_px: float, ball:
         return Gaze(normal_cam, sigma_n, False, True, sigma_n)
     fused = fuse_directions(normal_cam, sigma_n**2, direction, var_dir)
     return Gaze(fused, math.sqrt(sigma_n**2 * var_dir / (sigma_n**2 + var_dir)), True, False, sigma_n)
+
+
+def other_pick_deg(gaze: Gaze, other: CirclePose, a_px: float, ball: Eyeball | None, T_world_cam: FloatArray,
+                   depth_mm: float, p: EyeballParams, axis_px: float | None = None) -> float:
+    """How far the reported gaze would move had the other candidate been taken (deg): both fused alike (see
+    :func:`fuse_gaze`), so a pick that the tracked eyeball centre outweighs costs little."""
+    alt = fuse_gaze(other.center, other.normal, a_px, ball, T_world_cam, depth_mm, p, axis_px)
+    return angle_between_deg(gaze.normal, alt.normal)
 
 
 def gaze_confidence(gaze: Gaze) -> float:
@@ -478,7 +506,9 @@ class AmbiguityParams:
     camera's own frame); the candidate whose implied eyeball centre is nearer the tracked one (see
     :class:`Eyeball`, updated only while the choice is surer than ``eyeball_update_log_odds`` and the two
     candidates' centres are more than ``eyeball_update_apart_mm`` apart, so that an unsure stretch -- a frontal
-    crossing -- cannot drag it after the wrong track) gains up to this much log-odds
+    crossing -- cannot drag it after the wrong track, and the chosen candidate's centre stayed where its track
+    predicted it, within ``eyeball_update_step_mm`` or two of its own sigmas: a lid half over the limbus, a
+    mis-fit, a wrong track that moves while the eye turns teach it nothing) gains up to this much log-odds
     per frame (``eyeball_sigma_mm`` the spread of a candidate's centre about the tracked one). It decides near
     frontal views, where a sclera box
     off by a few pixels points to the wrong candidate, and is clipped below ``evidence_clip`` so that a
@@ -497,6 +527,7 @@ class AmbiguityParams:
     eyeball_evidence_clip: float = 1.0
     eyeball_update_log_odds: float = 2.0
     eyeball_update_apart_mm: float = 2.0
+    eyeball_update_step_mm: float = 1.0
     ball: EyeballParams = field(default_factory=lambda: EyeballParams())
 
     @property
@@ -552,6 +583,7 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     eyeballs = tuple(to_world(T, e) for e in cam_eyeballs)
     separation = angle_between_deg(candidates[0].normal, candidates[1].normal)
     prior, followed = 0.0, None  # followed: the candidate on the track taken last time
+    predicted: tuple[FloatArray, FloatArray] | None = None  # where each candidate's track expected its centre
     ball: Eyeball | None = None
     rates = (np.zeros(3), np.zeros(3))
     dt = 0.0 if state is None else t_s - state.t_s
@@ -562,6 +594,7 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         same = float(np.linalg.norm(eyeballs[0] - a) + np.linalg.norm(eyeballs[1] - b))
         swap = float(np.linalg.norm(eyeballs[0] - b) + np.linalg.norm(eyeballs[1] - a))
         order = (0, 1) if same <= swap else (1, 0)  # the state's track that each candidate continues
+        predicted = ((a, b)[order[0]], (a, b)[order[1]])
         # near a frontal view the two tracks are too close to tell apart: what the log-odds knew about which is
         # which fades with how clearly this frame's matching is decided
         trust = min(1.0, abs(same - swap) / (2.0 * p.eyeball_sigma_mm))
@@ -602,23 +635,30 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         rule = "none"
     choice = Choice(candidates[index], index, rule, math.tanh(abs(log_odds) / 2.0), separation)
     axis = p.ball.axis_sigma_px if axis_px is None else axis_px
-    ball = update_eyeball(ball, _eyeball_sample(candidates, eyeballs, index, log_odds, a_px, axis, t_s, p), t_s, p.ball)
+    step = None if predicted is None else float(np.linalg.norm(eyeballs[index] - predicted[index]))
+    ball = update_eyeball(ball, _eyeball_sample(candidates, eyeballs, index, log_odds, a_px, axis, t_s, p, step),
+                          t_s, p.ball)
     return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, rates, ball)
 
 
 def _eyeball_sample(candidates: Candidates, eyeballs: Sequence[FloatArray], index: int, log_odds: float, a_px: float,
-                    axis_px: float, t_s: float, p: AmbiguityParams) -> Eyeball | None:
+                    axis_px: float, t_s: float, p: AmbiguityParams, step_mm: float | None) -> Eyeball | None:
     """What this frame teaches the tracked eyeball centre: the chosen candidate's centre, with its variance (the
     normal's error times the depth, and the iris centre's error), when the choice is sure
     (``eyeball_update_log_odds``) and the view oblique (the two candidates' centres at least
-    ``eyeball_update_apart_mm`` apart). Not from frontal views: there the pick is decided by the tracked centre
-    itself, and its samples would pull it after its own error."""
-    if abs(log_odds) < p.eyeball_update_log_odds or \
+    ``eyeball_update_apart_mm`` apart), and steady: the chosen centre ``step_mm`` from where its track predicted
+    it, at most ``eyeball_update_step_mm`` or two of its sigmas (None: no track yet, nothing learnt). Not from
+    frontal views: there the pick is decided by the tracked centre itself, and its samples would pull it after its
+    own error; not from a frame whose centre jumped (a lid closing or opening over the limbus, a mis-fit): one such
+    sample with a small variance moves the centre by a large part of its error."""
+    if step_mm is None or abs(log_odds) < p.eyeball_update_log_odds or \
             float(np.linalg.norm(eyeballs[0] - eyeballs[1])) < p.eyeball_update_apart_mm:
         return None
     chosen = candidates[index]
-    var_n = (p.depth_mm * normal_sigma(chosen.normal, chosen.center, a_px, axis_px)) ** 2
-    return Eyeball(eyeballs[index], var_n + p.ball.center_sigma_mm**2, t_s)
+    var = (p.depth_mm * normal_sigma(chosen.normal, chosen.center, a_px, axis_px)) ** 2 + p.ball.center_sigma_mm**2
+    if step_mm > max(p.eyeball_update_step_mm, 2.0 * math.sqrt(var)):
+        return None
+    return Eyeball(eyeballs[index], var, t_s)
 
 
 def _project(p: FloatArray, K: FloatArray) -> FloatArray:
@@ -716,6 +756,13 @@ def _must_reset(state: PoseFilterState, center: FloatArray, normal: FloatArray, 
 # --------------------------------------------------------------------------- confidence
 
 
+def pick_matters(choice: Choice, frontal_deg: float, ellipse_noise_deg: float) -> bool:
+    """Whether taking the wrong one of the two candidates would matter: their normals differ by at least
+    ``max(frontal_deg, 3 ellipse_noise_deg)`` (closer, a wrong pick costs no more than the ellipse normal's own
+    expected error)."""
+    return choice.separation_deg >= max(frontal_deg, 3.0 * ellipse_noise_deg)
+
+
 def pose_confidence(
     fit_confidence: float,
     choice: Choice,
@@ -739,7 +786,7 @@ def pose_confidence(
       penalised; 1 without history (``None``).
     """
     fit = min(1.0, max(0.0, fit_confidence)) if math.isfinite(fit_confidence) else 0.0
-    ambiguity = 1.0 if choice.separation_deg < max(frontal_deg, 3.0 * ellipse_noise_deg) else 0.5 + 0.5 * choice.margin
+    ambiguity = 0.5 + 0.5 * choice.margin if pick_matters(choice, frontal_deg, ellipse_noise_deg) else 1.0
     temporal = 1.0
     if jump_mm is not None and jump_deg is not None:
         c_deg = math.hypot(consistency_deg, 2.0 * noise_deg)

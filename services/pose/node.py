@@ -9,7 +9,8 @@ ellipse's normal with the direction from the tracked eyeball centre (best near f
 ellipse hardly tells its tilt); the filter runs in that world frame, so a moving camera adds no lag.
 
 Counters: ``received.<topic>``, ``published.eye``, ``tracked``,
-``untracked.<reason>`` (``not_found``, ``no_calibration``, ``low_confidence``) and ``rejected.<reason>`` for bad input
+``untracked.<reason>`` (``not_found``, ``no_calibration``, ``low_confidence``, ``ambiguous``) and
+``rejected.<reason>`` for bad input
 (``bad_ellipse``, ``outside_image``, ``too_small``, ``too_oblique``, ``degenerate``, ``bad_sclera``,
 ``bad_calibration``, ``bad_arm_state``, ``wrong_type``, ``unknown_topic``); ``gaze.fused`` / ``gaze.disagree``
 count frames whose normal took the eyeball centre in, or where the two disagreed (the normal alone is used and
@@ -43,6 +44,7 @@ from services.pose.core import (
     fuse_gaze,
     gaze_confidence,
     implied_eyeball_center,
+    other_pick_deg,
     paper_pose,
     pose_confidence,
     predict_pose,
@@ -213,6 +215,10 @@ class PoseNode:
             implied_eyeball_center(center, normal, cfg.eyeball_radius_mm, cfg.iris_radius_mm)
         if confidence < cfg.min_confidence:  # lost is better than wrong: the arm would follow it
             return self._untracked(msg, msg.iris, sclera, "low_confidence")
+        if choice.margin < cfg.min_ambiguity_margin and other_pick_deg(
+                gaze, candidates[1 - choice.index], ellipse.a, ball, T, depth, ep, axis) >= \
+                max(cfg.frontal_deg, 3.0 * math.degrees(gaze.sigma_rad)):
+            return self._untracked(msg, msg.iris, sclera, "ambiguous")  # a coin flip between two far-apart gazes
         self.counters["tracked"] += 1
         return EyePose(
             header=msg.header, tracked=True, center_mm=_vec3(center), normal=_vec3(normal),
