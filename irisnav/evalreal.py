@@ -3,9 +3,11 @@
 Photos are tracked one at a time as a 3-frame clip (fresh stages per photo, focal length
 ``--photo-focal-scale`` x width), scored on the last frame; a video sequence is tracked in order through
 one set of stages (focal length ``focal_scale`` x width from the file) and scored on its annotated frames.
-Only ``checked`` entries count. Per split: found rate (tracked, centre within 0.25 of the annotated mean
-radius, mean radius within 15 %), precision (found / tracked), centre error median and p95 and IoU median
-over tracked frames, frame-to-frame jitter of the tracked centre on video, and how the confidence of the
+Only ``checked`` entries count. "Tracked" is the iris: the eye pose is tracked, or untracked only because its
+gaze is ambiguous (``untracked_reason`` "ambiguous": the limbus is found, but nothing in a static view tells its
+two gazes apart; counted apart, the arm never gets such a pose). Per split: found rate (tracked, centre within 0.25
+of the annotated mean radius, mean radius within 15 %), precision (found / tracked), centre error median and p95
+and IoU median over tracked frames, frame-to-frame jitter of the tracked centre on video, and how the confidence of the
 fits separates right from wrong ones. An overlay sheet (annotation green, tracked estimate blue when
 found, red when wrong, untracked fit yellow) is written for a person to look at.
 """
@@ -46,14 +48,18 @@ from services.pose.config import PoseConfig
 from services.pose.node import PoseNode
 
 PHOTO_CLIP = 3
+#: the pose's reason for an iris that is found but whose gaze is a coin flip between its two candidates: this
+#: evaluation scores the limbus, so such a frame counts as tracked (the arm never gets it)
+AMBIGUOUS = "ambiguous"
 
 
 @dataclass
 class Scored:
     entry: Entry
-    tracked: bool
+    tracked: bool  # the iris: the pose is tracked, or only its gaze is ambiguous (see gaze_ambiguous)
     estimate: Ellipse | None  # the fit carried by the eye pose (tracked or not)
     confidence: float
+    gaze_ambiguous: bool = False  # the pose is untracked.ambiguous: its iris found, its two gazes not told apart
 
     @property
     def found(self) -> bool:
@@ -104,12 +110,14 @@ class Tracker:
             yield eye
 
 
-def _scored(entry: Entry, eye: EyePose | None) -> Scored:
+def score_eye(entry: Entry, eye: EyePose | None) -> Scored:
     est = None
     if eye is not None and eye.iris is not None:
         e = eye.iris
         est = Ellipse(e.cx, e.cy, e.a, e.b, e.angle_deg)
-    return Scored(entry, bool(eye is not None and eye.tracked), est, 0.0 if eye is None else float(eye.confidence))
+    ambiguous = eye is not None and eye.untracked_reason == AMBIGUOUS
+    return Scored(entry, bool(eye is not None and (eye.tracked or ambiguous)), est,
+                  0.0 if eye is None else float(eye.confidence), ambiguous)
 
 
 def score_photos(ann: AnnotationSet, entries: list[Entry], tracker: Tracker, focal_scale: float,
@@ -118,7 +126,7 @@ def score_photos(ann: AnnotationSet, entries: list[Entry], tracker: Tracker, foc
     for e in entries:
         img = read_image(ann.resolve(e.image))
         eyes = list(tracker.run([img] * PHOTO_CLIP, focal_scale, 30.0))
-        out.append(_scored(e, eyes[-1]))
+        out.append(score_eye(e, eyes[-1]))
         if bar:
             bar.update()
     return out
@@ -141,14 +149,14 @@ def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker:
                 bar.update()
 
     for idx, eye in enumerate(tracker.run(frames(), spec.focal_scale, spec.fps)):
-        if eye is not None and eye.tracked and eye.iris is not None:
+        if eye is not None and (eye.tracked or eye.untracked_reason == AMBIGUOUS) and eye.iris is not None:
             if prev is not None and prev.iris is not None:
                 moves.append(math.hypot(eye.iris.cx - prev.iris.cx, eye.iris.cy - prev.iris.cy))
             prev = eye
         else:
             prev = None
         if idx in want:
-            scored.append(_scored(want[idx], eye))
+            scored.append(score_eye(want[idx], eye))
     return scored, moves
 
 
@@ -166,12 +174,13 @@ def figures(scored: Sequence[Scored], moves: Sequence[float] | None = None) -> d
         return None if v is None else round(v, n)
 
     per_image = [{"image": Path(s.entry.image).name, "frame": s.entry.frame, "tracked": s.tracked, "found": s.found,
-                  "right": s.right, "confidence": round(s.confidence, 4),
+                  "right": s.right, "gaze_ambiguous": s.gaze_ambiguous, "confidence": round(s.confidence, 4),
                   "centre_err_px": None if s.centre_error_px() is None else round(s.centre_error_px() or 0.0, 2)}
                  for s in scored]
     return {
         "per_image": per_image,
         "images": len(scored), "with_limbus": len(with_limbus), "tracked": len(tracked), "found": len(found),
+        "gaze_ambiguous": sum(1 for s in tracked if s.gaze_ambiguous),
         "found_rate": r(len(found) / len(with_limbus)) if with_limbus else None,
         "precision": r(len(found) / len(tracked)) if tracked else None,
         "tracked_without_limbus": sum(1 for s in tracked if s.entry.limbus is None),
@@ -270,11 +279,11 @@ def rows_of(figs: dict[str, Any]) -> list[list[Any]]:
             continue
         c = f["confidence"]
         jit = f["jitter_px"]["median"] if f.get("jitter_px") else "-"
-        rows.append([name, f["images"], f["tracked"], f["found"], f["found_rate"], f["precision"],
+        rows.append([name, f["images"], f["tracked"], f["gaze_ambiguous"], f["found"], f["found_rate"], f["precision"],
                      f["centre_err_px"]["median"], f["centre_err_px"]["p95"], f["iou_median"], jit,
                      f"{c['right']['min']}/{c['wrong']['max']}"])
     return rows
 
 
-HEADERS = ["set/split", "images", "tracked", "found", "found rate", "precision", "err med px", "err p95 px",
-           "IoU med", "jitter px", "conf right min/wrong max"]
+HEADERS = ["set/split", "images", "tracked", "of them gaze ambiguous", "found", "found rate", "precision",
+           "err med px", "err p95 px", "IoU med", "jitter px", "conf right min/wrong max"]

@@ -29,8 +29,13 @@ class EyePose(Message, frozen=True, kw_only=True):
     #: the normal's expected error (deg, one sigma): large head-on from the ellipse alone, small once the tracked
     #: eyeball centre takes part (``confidence`` is how likely the pose is right, this how precise it is)
     gaze_sigma_deg: float | None = None
+    #: why the pose is not tracked (the pose stage's ``untracked.<reason>``: ``not_found``, ``low_confidence``,
+    #: ``ambiguous`` -- the iris is found but nothing tells its two gazes apart -- ...); empty when tracked or not said
+    untracked_reason: str = ""
 
     def validate(self) -> None:
+        if self.tracked and self.untracked_reason:
+            raise ValueError(f"a tracked eye pose has an untracked_reason ({self.untracked_reason!r})")
         if self.gaze_sigma_deg is not None and not (math.isfinite(self.gaze_sigma_deg) and self.gaze_sigma_deg >= 0):
             raise ValueError(f"gaze_sigma_deg {self.gaze_sigma_deg} is not a finite non-negative angle")
         if self.tracked and (self.center_mm is None or self.normal is None):

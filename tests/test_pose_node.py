@@ -211,6 +211,7 @@ def test_bad_sclera_is_ignored_and_counted() -> None:
     pose = one_eye(node, msg)
     # without a sclera centre nothing tells the two oblique candidates apart: a coin flip, published untracked
     assert not pose.tracked and pose.iris is not None and pose.ambiguity == "none"
+    assert pose.untracked_reason == "ambiguous"
     assert node.counters["rejected.bad_sclera"] == 1 and node.counters["untracked.ambiguous"] == 1
     # looking into the camera the two candidates meet and the pick does not matter: tracked without a sclera
     msg = msgspec.structs.replace(fit_for(2, EYEBALL, -EYEBALL / np.linalg.norm(EYEBALL)), sclera_center_px=None)

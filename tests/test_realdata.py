@@ -12,13 +12,16 @@ import pytest
 
 from irisnav.annotate import fit_points, refine
 from irisnav.annotate import main as annotate_main
+from irisnav.evalreal import figures, score_eye
 from irisnav.realdata import (
+    Entry,
     box_of_ellipse,
     ellipse_iou,
     is_found,
     load_annotations,
     visible_iris_box,
 )
+from schemas import EllipseMsg, EyePose, Header
 from services.common.errors import BadInput
 from services.common.geometry import Ellipse
 
@@ -159,3 +162,22 @@ def test_eval_figures_count_found_precision_errors_and_jitter() -> None:
     assert f["jitter_px"]["median"] == pytest.approx(0.4)
     assert f["confidence"]["right"]["n"] == 3 and f["confidence"]["right"]["min"] == pytest.approx(0.01)
     assert f["confidence"]["wrong"]["max"] == pytest.approx(0.4)
+
+
+def test_eval_real_scores_the_iris_of_a_pose_whose_gaze_alone_is_ambiguous() -> None:
+    """eval --real scores the limbus: an iris found but whose two gazes nothing tells apart (untracked.ambiguous,
+    which the arm never gets) counts as tracked and is counted apart; a pose lost for another reason does not."""
+    limbus = Ellipse(100.0, 80.0, 30.0, 28.0, 10.0)
+    entry = Entry(image="a.png", limbus=limbus, checked=True)
+    iris = EllipseMsg(cx=101.0, cy=80.0, a=30.0, b=28.0, angle_deg=10.0)
+    header = Header(seq=0, stamp_ns=1, frame_id="cam0")
+    ambiguous = EyePose(header=header, tracked=False, iris=iris, untracked_reason="ambiguous")
+    lost = EyePose(header=header, tracked=False, iris=iris, untracked_reason="low_confidence")
+    a, b = score_eye(entry, ambiguous), score_eye(entry, lost)
+    assert a.tracked and a.gaze_ambiguous and a.found
+    assert not b.tracked and not b.gaze_ambiguous and not b.found and b.right
+    f = figures([a, b])
+    assert (f["tracked"], f["gaze_ambiguous"], f["found"]) == (1, 1, 1)
+    with pytest.raises(ValueError, match="untracked_reason"):
+        EyePose(header=header, tracked=True, center_mm=(0.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0),
+                untracked_reason="ambiguous").validate()

@@ -260,7 +260,7 @@ class PoseNode:
         if reason is not None:
             self.counters[f"untracked.{reason}"] += 1
         return EyePose(header=msg.header, tracked=False, iris=iris, sclera_center_px=sclera,
-                       method=self.config.method)
+                       method=self.config.method, untracked_reason=reason or "")
 
     def _reject(self, exc: Rejected) -> None:
         key = f"rejected.{exc.reason}"
