@@ -151,3 +151,68 @@ def test_the_first_target_after_an_enable_needs_a_surer_pose() -> None:
     n = len(rig.targets)
     rig.run(0.3)
     assert len(rig.targets) > n
+
+
+# ---- a saccade: the eye jumps about the same eyeball centre -----------------------------------------------------
+
+
+def _saccade(rig: Rig, deg: float, shift_mm: float = 0.0) -> None:
+    """Turn the gaze by ``deg`` about the eyeball centre (moved by ``shift_mm`` along x: a moved head)."""
+    ball = rig.eye.center - LIMBUS_DEPTH_MM * rig.eye.normal + np.array([shift_mm, 0.0, 0.0])
+    turned = rpy_to_matrix(math.radians(deg), 0.0, 0.0) @ rig.eye.normal
+    rig.eye = EyeInBase(ball + LIMBUS_DEPTH_MM * turned, turned)
+
+
+def _max_speed_mm_s(rig: Rig, since: int) -> float:
+    tcps = rig.tcp_log[since:]
+    return max(pose_delta(a, b)[0] for a, b in zip(tcps, tcps[1:], strict=False)) / DT
+
+
+def test_a_saccade_is_taken_up_once_its_poses_agree_and_the_arm_moves_there_within_its_limits() -> None:
+    rig = Rig()
+    rig.enable()
+    rig.run(4.0)
+    assert rig.error()[1] < 0.5
+    start, held = len(rig.tcp_log), rig.tcp
+    _saccade(rig, 15.0)  # beyond max_jump_deg
+    rig.run(0.3)
+    assert rig.node.counters["reacquired"] == 0 and rig.node.counters["rejected.jump"] > 0
+    assert rig.moved_since(held) < 0.5  # held while the refused poses have agreed for less than reacquire_after_s
+    rig.run(5.0)
+    assert rig.node.counters["reacquired"] == 1
+    assert rig.error()[1] < 0.5 and abs(rig.error()[0] - rig.cfg.standoff_mm) < 1.0
+    assert _max_speed_mm_s(rig, start) <= rig.cfg.v_max_mm_s * 1.02
+
+
+@pytest.mark.parametrize("case", ["eyeball_moved", "unsure", "off", "scattered"])
+def test_a_jump_that_is_not_a_clean_saccade_holds_the_arm_until_a_new_enable(case: str) -> None:
+    rig = Rig(**({"reacquire_after_s": 0.0} if case == "off" else {}))
+    rig.enable()
+    rig.run(4.0)
+    held = rig.tcp
+    if case == "eyeball_moved":  # the head moved 2 mm as the gaze jumped (or a mirror pick): not the same eye
+        _saccade(rig, 15.0, shift_mm=2.0)
+    else:
+        _saccade(rig, 15.0)
+    if case == "unsure":
+        rig.confidence = 0.7  # tracked, above min_confidence, below acquire_min_confidence
+    if case == "scattered":  # refused targets that do not agree with each other: 15 and 25 deg in turn
+        base_normal, ball = rig.eye.normal, rig.eye.center - LIMBUS_DEPTH_MM * rig.eye.normal
+        flip = [0]
+
+        def alternate(msg: EyePose) -> EyePose:
+            flip[0] ^= 1
+            if not flip[0]:
+                return msg
+            n_b = rpy_to_matrix(math.radians(10.0), 0.0, 0.0) @ base_normal
+            inv = np.linalg.inv(rig.camera())
+            c = inv[:3, :3] @ (ball + LIMBUS_DEPTH_MM * n_b) + inv[:3, 3]
+            n = inv[:3, :3] @ n_b
+            return msgspec.structs.replace(msg, center_mm=tuple(float(v) for v in c),
+                                           normal=tuple(float(v) for v in n))
+
+        rig.eye_override = alternate
+    rig.run(3.0)
+    assert rig.node.counters["reacquired"] == 0 and rig.node.counters["rejected.jump"] > 20
+    assert rig.moved_since(held) < 0.5
+    assert rig.last_state().mode == "holding"

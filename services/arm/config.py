@@ -61,6 +61,17 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     workspace_max_mm: Vec3 = (700.0, 700.0, 900.0)
     max_jump_mm: float = 25.0
     max_jump_deg: float = 10.0
+    # a jump the eye made (a saccade: it turned about the same eyeball centre) is taken up without a new enable once
+    # the refused targets have agreed with each other (within reacquire_spread_mm / _deg of the first of them) for
+    # reacquire_after_s, every one of them at least acquire_min_confidence sure and its implied eyeball centre
+    # within reacquire_eyeball_mm of the last accepted pose's (a moved head, a mirror pick of the ambiguity -- its
+    # centre 1.8 mm or more off for any jump over 10 deg -- or a mis-fit never are); the arm then moves there
+    # within every speed, acceleration and workspace limit, as after an enable. 0 = off: a jump holds the arm until
+    # a new enable
+    reacquire_after_s: float = 0.5
+    reacquire_spread_mm: float = 3.0
+    reacquire_spread_deg: float = 2.0
+    reacquire_eyeball_mm: float = 1.0
     # target motion per unit time: a new target may be at most max_jump + rate * age from every target accepted
     # in the last target_rate_window_s (so small steps cannot add up to a large, fast move). Above what a
     # followed eye needs (20 deg/s of eye rotation moves the target ~73 mm/s at 210 mm): a legitimate target
@@ -108,7 +119,8 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                     "target_rate_window_s", "max_follow_error_mm", "max_follow_error_deg", "follow_window_ms")
         check_numbers(self, positive, lambda v: v > 0, "{name}={value} must be a positive finite number",
                       ArmConfigError)
-        check_numbers(self, ("smoothing_tau_s", "step_min_mm", "step_min_deg"), lambda v: v >= 0,
+        check_numbers(self, ("smoothing_tau_s", "step_min_mm", "step_min_deg", "reacquire_after_s",
+                             "reacquire_spread_mm", "reacquire_spread_deg", "reacquire_eyeball_mm"), lambda v: v >= 0,
                       "{name}={value} must be a non-negative finite number", ArmConfigError)
         _in_range("max_clock_skew_ms", self.max_clock_skew_ms, 0.0, 1000.0)
         _in_range("max_camera_tilt_deg", self.max_camera_tilt_deg, 0.0, 180.0)

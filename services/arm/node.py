@@ -23,7 +23,9 @@ Rules (see :mod:`services.arm.safety` for their names):
   jump limits, at least ``acquire_min_confidence``); a target whose TCP or camera
   would leave the workspace box is rejected; while enabled, a target more than
   ``max_jump_mm``/``max_jump_deg`` from the previous accepted one is rejected (the reference is
-  reset only by a new enable, so an operator acknowledges a large move);
+  reset by a new enable, so an operator acknowledges a large move, or by a saccade of the eye: refused targets
+  that agree with each other for ``reacquire_after_s``, each sure and with its implied eyeball centre where the
+  last accepted pose had it; then every other limit still applies);
 - with no accepted pose for ``stale_ms`` the arm stops; ``ArmState.limit`` then names the last
   rejection reason, or ``stale_pose``;
 - the commanded pose moves towards the smoothed target within the speed/acceleration limits;
@@ -122,6 +124,8 @@ class ArmNode:
         self._command_refused = ""
         self._eye_stamp: tuple[int, int] | None = None  # (stamp_ns, seq) of the last accepted pose
         self._recent: deque[tuple[int, FloatArray]] = deque()  # accepted targets, (monotonic ns, target)
+        self._last_ball: FloatArray | None = None  # the last accepted pose's eyeball centre (base)
+        self._jumped: list[tuple[int, FloatArray]] = []  # agreeing targets refused as a jump (monotonic ns, target)
         self._step: StepMove | None = None
         self._diverged_ns: int | None = None  # since when the robot is not following the command
         self._fault = ""  # a rule that stopped and disabled the arm until a new enable (not_following)
@@ -173,7 +177,7 @@ class ArmNode:
             self._reject(reason, f"enable{who} (command {cid!r}) refused: {reason}")
             return
         self.estop, self.enabled, self._acquired, self._balls = False, True, False, deque()
-        self._fault, self._recent, self._eye_stamp = "", deque(), None
+        self._fault, self._recent, self._eye_stamp, self._jumped = "", deque(), None, []
         self._applied(cid)
         self.counters["enabled"] += 1
         log.info("arm: motion enabled%s (command %r)", who, cid)
@@ -231,6 +235,17 @@ class ArmNode:
             self._recent.popleft()
         recent = self._recent if reference is not None else ()
         reason = safety.check_target(target, eye_b, reference, self.cfg, self.T_tcp_cam, recent, now_ns)
+        if reason == safety.JUMP and self._saccade_done(target, ball, eye.confidence, now_ns):
+            reason = safety.check_target(target, eye_b, None, self.cfg, self.T_tcp_cam)  # as after an enable
+            if not reason:
+                dist, ang = pose_delta(self._target, target) if self._target is not None else (0.0, 0.0)
+                log.warning("arm: took up a jump of the eye (%.1f mm / %.1f deg, eyeball centre in place, %d "
+                            "agreeing poses over %.2f s)", dist, math.degrees(ang), len(self._jumped),
+                            (now_ns - self._jumped[0][0]) / 1e9)
+                self.counters["reacquired"] += 1
+                self._recent, self._jumped = deque(), []
+        elif reason != safety.JUMP:
+            self._jumped = []
         if reason:
             return self._reject(reason, f"target from eye pose seq={eye.header.seq} rejected: {reason}")
         self._eye, self._eye_ns, self._target = eye_b, now_ns, target
@@ -238,6 +253,7 @@ class ArmNode:
         if self.enabled:
             self._recent.append((now_ns, target))
         self._balls.append((now_ns, ball))
+        self._last_ball, self._jumped = ball, []
         self._last_reject = self._last_logged = ""
         if self._goal is None or not self._acquired:
             self._goal = target
@@ -246,6 +262,24 @@ class ArmNode:
         self.counters["published.arm/target"] += 1
         header = Header(eye.header.seq, eye.header.stamp_ns, self.cfg.base_frame, eye.header.trace)
         return [("arm/target", ArmTarget(header=header, tcp=pose_to_msg(target), source_seq=eye.header.seq))]
+
+    def _saccade_done(self, target: FloatArray, ball: FloatArray, confidence: float, now_ns: int) -> bool:
+        """Whether a target refused as a jump ends a saccade to take up (see ``ArmConfig.reacquire_after_s``):
+        it and the refused ones before it agree, sure, about the eyeball centre the arm last followed, for long
+        enough. Keeps the run of agreeing refused targets."""
+        cfg = self.cfg
+        if cfg.reacquire_after_s <= 0 or self._last_ball is None:
+            return False
+        eyeball_ok = float(np.linalg.norm(ball - self._last_ball)) <= cfg.reacquire_eyeball_mm
+        if not eyeball_ok or confidence < cfg.acquire_min_confidence:
+            self._jumped = []
+            return False
+        if self._jumped:
+            dist, ang = pose_delta(self._jumped[0][1], target)
+            if dist > cfg.reacquire_spread_mm or math.degrees(ang) > cfg.reacquire_spread_deg:
+                self._jumped = []
+        self._jumped.append((now_ns, target))
+        return (now_ns - self._jumped[0][0]) / 1e9 >= cfg.reacquire_after_s
 
     def _reject(self, reason: str, text: str) -> Outgoing:
         self.counters[f"rejected.{reason}"] += 1
