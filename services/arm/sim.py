@@ -42,18 +42,29 @@ def forward_kinematics(q: FloatArray) -> FloatArray:
     return T
 
 
-def jacobian(q: FloatArray) -> FloatArray:
-    """Geometric Jacobian (6x6): rows 0-2 linear (mm/rad), rows 3-5 angular, base frame."""
+def _frames(q: FloatArray) -> list[FloatArray]:
+    """The base, then each joint's frame in the base (the last is the flange: :func:`forward_kinematics`)."""
     frames = [np.eye(4)]
     for i in range(6):
         frames.append(frames[-1] @ _dh(DH_A[i], DH_D[i], DH_ALPHA[i], float(q[i])))
-    p_end = frames[-1][:3, 3]
-    J = np.zeros((6, 6))
-    for i in range(6):
-        z, o = frames[i][:3, 2], frames[i][:3, 3]
-        J[:3, i] = np.cross(z, p_end - o)
-        J[3:, i] = z
+    return frames
+
+
+def _jacobian_of(frames: list[FloatArray]) -> FloatArray:
+    Z = np.array([f[:3, 2] for f in frames[:6]])  # joint axes (rows)
+    D = frames[-1][:3, 3] - np.array([f[:3, 3] for f in frames[:6]])  # joint origin -> flange
+    J = np.empty((6, 6))
+    # z x d, written out (np.cross costs more than the rest of an IK step on 3-vectors)
+    J[0] = Z[:, 1] * D[:, 2] - Z[:, 2] * D[:, 1]
+    J[1] = Z[:, 2] * D[:, 0] - Z[:, 0] * D[:, 2]
+    J[2] = Z[:, 0] * D[:, 1] - Z[:, 1] * D[:, 0]
+    J[3:] = Z.T
     return J
+
+
+def jacobian(q: FloatArray) -> FloatArray:
+    """Geometric Jacobian (6x6): rows 0-2 linear (mm/rad), rows 3-5 angular, base frame."""
+    return _jacobian_of(_frames(q))
 
 
 def inverse_kinematics(target: FloatArray, seed: FloatArray, iterations: int = 60,
@@ -62,12 +73,13 @@ def inverse_kinematics(target: FloatArray, seed: FloatArray, iterations: int = 6
     q = np.array(seed, dtype=np.float64)
     w = 100.0  # mm per radian: balances position and orientation error
     for _ in range(iterations):
-        T = forward_kinematics(q)
+        frames = _frames(q)
+        T = frames[-1]
         e_p = target[:3, 3] - T[:3, 3]
         e_r = matrix_to_rotvec(target[:3, :3] @ T[:3, :3].T)
         if np.linalg.norm(e_p) < tol_mm and np.linalg.norm(e_r) < tol_rad:
             return q if bool(np.all(np.abs(q) <= JOINT_LIMITS)) else None
-        J = jacobian(q)
+        J = _jacobian_of(frames)
         J[3:] *= w
         e = np.concatenate([e_p, w * e_r])
         lam2 = 1e-4 * (1.0 + float(e @ e))
