@@ -75,7 +75,7 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # target motion per unit time: a new target may be at most max_jump + rate * age from every target accepted
     # in the last target_rate_window_s (so small steps cannot add up to a large, fast move). Above what a
     # followed eye needs (20 deg/s of eye rotation moves the target ~73 mm/s at 210 mm): a legitimate target
-    # refused here falls behind and the next one is a jump, which holds the arm until a new enable
+    # refused here falls behind and the next one is a jump, which holds the arm (see reacquire_after_s)
     max_target_speed_mm_s: float = 150.0
     max_target_rate_deg_s: float = 40.0
     target_rate_window_s: float = 2.0
