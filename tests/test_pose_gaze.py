@@ -164,7 +164,8 @@ def test_the_tracked_eyeball_centre_averages_its_samples_and_its_variance_grows_
 
 def test_new_settings_are_validated_naming_the_key() -> None:
     for key, value in (("camera_pose_max_gap_ms", 0.0), ("ellipse_axis_sigma_px", -1.0),
-                       ("eyeball_process_mm2_s", -0.1), ("gaze_gate_sigmas", float("nan"))):
+                       ("eyeball_process_mm2_s", -0.1), ("gaze_gate_sigmas", float("nan")),
+                       ("min_ambiguity_margin", 1.5), ("eyeball_update_step_mm", -1.0)):
         with pytest.raises(ValueError, match=key):
             PoseConfig(**{key: value}).validate()  # type: ignore[arg-type]
 
