@@ -45,12 +45,9 @@ from services.detect.node import DetectNode, open_detector
 from services.fit.config import FitConfig
 from services.fit.node import FitNode
 from services.pose.config import PoseConfig
-from services.pose.node import PoseNode
+from services.pose.node import AMBIGUOUS, PoseNode
 
 PHOTO_CLIP = 3
-#: the pose's reason for an iris that is found but whose gaze is a coin flip between its two candidates: this
-#: evaluation scores the limbus, so such a frame counts as tracked (the arm never gets it)
-AMBIGUOUS = "ambiguous"
 
 
 @dataclass
@@ -115,6 +112,8 @@ def score_eye(entry: Entry, eye: EyePose | None) -> Scored:
     if eye is not None and eye.iris is not None:
         e = eye.iris
         est = Ellipse(e.cx, e.cy, e.a, e.b, e.angle_deg)
+    # this evaluation scores the limbus: an iris whose gaze alone is a coin flip counts as tracked (the arm never
+    # gets such a pose)
     ambiguous = eye is not None and eye.untracked_reason == AMBIGUOUS
     return Scored(entry, bool(eye is not None and (eye.tracked or ambiguous)), est,
                   0.0 if eye is None else float(eye.confidence), ambiguous)

@@ -22,9 +22,12 @@ from services.common.geometry import (
 from services.common.transforms import interpolate, invert, pose_delta, pose_to_msg, rpy_to_matrix, transform
 from services.pose.config import PoseConfig
 from services.pose.core import (
+    Choice,
+    CirclePose,
     Eyeball,
     EyeballParams,
     camera_pose_at,
+    coin_flip,
     fuse_gaze,
     mirror_normal,
     normal_sigma,
@@ -151,6 +154,28 @@ def test_gaze_fusion_pulls_a_frontal_normal_to_the_eyeball_direction_and_gates_a
     g = fuse_gaze(center, noisy, 60.0, far, T, DEPTH, p)
     assert g.disagree and not g.fused and np.allclose(g.normal, noisy)
     assert not fuse_gaze(center, noisy, 60.0, None, T, DEPTH, p).fused
+
+
+def test_a_coin_flip_counts_only_where_the_other_pick_would_move_the_reported_gaze() -> None:
+    p = EyeballParams()
+    T = np.eye(4)
+    center = np.array([5.0, -3.0, 210.0])
+    # 5.5 deg off the line of sight: the candidates 11 deg apart, the normal known to 2.8 deg
+    n = rpy_to_matrix(math.radians(5.5), 0.0, 0.0) @ (-center / np.linalg.norm(center))
+    mirror = mirror_normal(center, n)
+    chosen, other = CirclePose(center, n), CirclePose(center, mirror)
+    gaze = fuse_gaze(center, n, 60.0, None, T, DEPTH, p)  # no tracked eyeball centre: the normal alone
+
+    def flip(margin: float, ball: Eyeball | None) -> bool:
+        g = gaze if ball is None else fuse_gaze(center, n, 60.0, ball, T, DEPTH, p)
+        return coin_flip(Choice(chosen, 0, "none", margin, 11.0), g, other, 60.0, ball, T, DEPTH, p, None, 0.5,
+                         5.0)
+
+    assert flip(0.1, None)  # 11 deg apart, nothing to tell them: lost
+    assert not flip(0.6, None)  # sure enough
+    # a well-learnt eyeball centre outweighs the ellipse: either pick fuses to nearly the same gaze (the mirror
+    # is still within the fusion's gate)
+    assert not flip(0.1, Eyeball(center - DEPTH * n, 1e-4, 0.0))
 
 
 def test_the_tracked_eyeball_centre_averages_its_samples_and_its_variance_grows_unobserved() -> None:

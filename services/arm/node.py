@@ -238,7 +238,8 @@ class ArmNode:
         if reason == safety.JUMP and self._saccade_done(target, ball, eye.confidence, now_ns):
             reason = safety.check_target(target, eye_b, None, self.cfg, self.T_tcp_cam)  # as after an enable
             if not reason:
-                dist, ang = pose_delta(self._target, target) if self._target is not None else (0.0, 0.0)
+                assert self._target is not None  # the jump was measured from it
+                dist, ang = pose_delta(self._target, target)
                 log.warning("arm: took up a jump of the eye (%.1f mm / %.1f deg, eyeball centre in place, %d "
                             "agreeing poses over %.2f s)", dist, math.degrees(ang), len(self._jumped),
                             (now_ns - self._jumped[0][0]) / 1e9)

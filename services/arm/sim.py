@@ -36,10 +36,7 @@ def _dh(a: float, d: float, alpha: float, theta: float) -> FloatArray:
 
 def forward_kinematics(q: FloatArray) -> FloatArray:
     """T_base_flange (mm) of joint angles ``q`` (rad)."""
-    T = np.eye(4)
-    for i in range(6):
-        T = T @ _dh(DH_A[i], DH_D[i], DH_ALPHA[i], float(q[i]))
-    return T
+    return _frames(q)[-1]
 
 
 def _frames(q: FloatArray) -> list[FloatArray]:

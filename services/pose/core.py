@@ -375,12 +375,16 @@ def fuse_gaze(center_cam: FloatArray, normal_cam: FloatArray, a_px: float, ball:
     return Gaze(fused, math.sqrt(sigma_n**2 * var_dir / (sigma_n**2 + var_dir)), True, False, sigma_n)
 
 
-def other_pick_deg(gaze: Gaze, other: CirclePose, a_px: float, ball: Eyeball | None, T_world_cam: FloatArray,
-                   depth_mm: float, p: EyeballParams, axis_px: float | None = None) -> float:
-    """How far the reported gaze would move had the other candidate been taken (deg): both fused alike (see
-    :func:`fuse_gaze`), so a pick that the tracked eyeball centre outweighs costs little."""
+def coin_flip(choice: Choice, gaze: Gaze, other: CirclePose, a_px: float, ball: Eyeball | None,
+              T_world_cam: FloatArray, depth_mm: float, p: EyeballParams, axis_px: float | None, min_margin: float,
+              frontal_deg: float) -> bool:
+    """Whether the pick is a coin flip that matters: less sure than ``min_margin``, and the other candidate, fused
+    alike (see :func:`fuse_gaze`: a pick that the tracked eyeball centre outweighs costs little), would move the
+    reported gaze by ``max(frontal_deg, 3 gaze sigma)`` or more."""
+    if choice.margin >= min_margin:
+        return False
     alt = fuse_gaze(other.center, other.normal, a_px, ball, T_world_cam, depth_mm, p, axis_px)
-    return angle_between_deg(gaze.normal, alt.normal)
+    return angle_between_deg(gaze.normal, alt.normal) >= max(frontal_deg, 3.0 * math.degrees(gaze.sigma_rad))
 
 
 def gaze_confidence(gaze: Gaze) -> float:

@@ -39,12 +39,12 @@ from services.pose.core import (
     PoseFilterState,
     axis_sigma_px,
     camera_pose_at,
+    coin_flip,
     exact_pose,
     filter_pose,
     fuse_gaze,
     gaze_confidence,
     implied_eyeball_center,
-    other_pick_deg,
     paper_pose,
     pose_confidence,
     predict_pose,
@@ -57,6 +57,8 @@ from services.pose.core import (
 log = logging.getLogger("irisnav.pose")
 T = TypeVar("T")
 
+#: the untracked reason of a pose whose iris is found but whose two gazes nothing tells apart (see core.coin_flip)
+AMBIGUOUS = "ambiguous"
 LOG_EVERY = 100  # a repeated rejection reason is logged at its 1st, 100th, 200th... occurrence
 DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
 OPENCV_D_LENGTHS = (0, 4, 5, 8, 12, 14)
@@ -215,10 +217,9 @@ class PoseNode:
             implied_eyeball_center(center, normal, cfg.eyeball_radius_mm, cfg.iris_radius_mm)
         if confidence < cfg.min_confidence:  # lost is better than wrong: the arm would follow it
             return self._untracked(msg, msg.iris, sclera, "low_confidence")
-        if choice.margin < cfg.min_ambiguity_margin and other_pick_deg(
-                gaze, candidates[1 - choice.index], ellipse.a, ball, T, depth, ep, axis) >= \
-                max(cfg.frontal_deg, 3.0 * math.degrees(gaze.sigma_rad)):
-            return self._untracked(msg, msg.iris, sclera, "ambiguous")  # a coin flip between two far-apart gazes
+        if coin_flip(choice, gaze, candidates[1 - choice.index], ellipse.a, ball, T, depth, ep, axis,
+                     cfg.min_ambiguity_margin, cfg.frontal_deg):
+            return self._untracked(msg, msg.iris, sclera, AMBIGUOUS)  # two far-apart gazes, nothing to tell them
         self.counters["tracked"] += 1
         return EyePose(
             header=msg.header, tracked=True, center_mm=_vec3(center), normal=_vec3(normal),
