@@ -8,8 +8,9 @@ gaze is ambiguous (``untracked_reason`` "ambiguous": the limbus is found, but no
 two gazes apart; counted apart, the arm never gets such a pose). Per split: found rate (tracked, centre within 0.25
 of the annotated mean radius, mean radius within 15 %), precision (found / tracked), centre error median and p95
 and IoU median over tracked frames, frame-to-frame jitter of the tracked centre on video, and how the confidence of the
-fits separates right from wrong ones. An overlay sheet (annotation green, tracked estimate blue when
-found, red when wrong, untracked fit yellow) is written for a person to look at.
+fits separates right from wrong ones, and how many tracked poses are sure enough for the arm to follow
+(``ArmConfig.min_confidence``) and to start following (``acquire_min_confidence``). An overlay sheet (annotation
+green, tracked estimate blue when found, red when wrong, untracked fit yellow) is written for a person to look at.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from irisnav.realdata import (
 )
 from irisnav.tools.progress import Progress
 from schemas import EyePose
+from services.arm.config import ArmConfig
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
 from services.common.calibration import calibration_of
@@ -168,6 +170,8 @@ def figures(scored: Sequence[Scored], moves: Sequence[float] | None = None) -> d
     ious = [ellipse_iou(s.estimate, s.entry.limbus) for s in tracked if s.estimate and s.entry.limbus]
     right_c = [s.confidence for s in scored if s.estimate is not None and s.right]
     wrong_c = [s.confidence for s in scored if s.estimate is not None and not s.right]
+    arm = ArmConfig()
+    posed = [s for s in tracked if not s.gaze_ambiguous]  # the arm never gets an ambiguous pose
 
     def r(v: float | None, n: int = 3) -> float | None:
         return None if v is None else round(v, n)
@@ -180,6 +184,8 @@ def figures(scored: Sequence[Scored], moves: Sequence[float] | None = None) -> d
         "per_image": per_image,
         "images": len(scored), "with_limbus": len(with_limbus), "tracked": len(tracked), "found": len(found),
         "gaze_ambiguous": sum(1 for s in tracked if s.gaze_ambiguous),
+        "arm_follows": sum(1 for s in posed if s.confidence >= arm.min_confidence),
+        "arm_acquires": sum(1 for s in posed if s.confidence >= arm.acquire_min_confidence),
         "found_rate": r(len(found) / len(with_limbus)) if with_limbus else None,
         "precision": r(len(found) / len(tracked)) if tracked else None,
         "tracked_without_limbus": sum(1 for s in tracked if s.entry.limbus is None),
@@ -280,9 +286,10 @@ def rows_of(figs: dict[str, Any]) -> list[list[Any]]:
         jit = f["jitter_px"]["median"] if f.get("jitter_px") else "-"
         rows.append([name, f["images"], f["tracked"], f["gaze_ambiguous"], f["found"], f["found_rate"], f["precision"],
                      f["centre_err_px"]["median"], f["centre_err_px"]["p95"], f["iou_median"], jit,
-                     f"{c['right']['min']}/{c['wrong']['max']}"])
+                     f"{c['right']['min']}/{c['wrong']['max']}", f"{f['arm_follows']}/{f['arm_acquires']}"])
     return rows
 
 
 HEADERS = ["set/split", "images", "tracked", "of them gaze ambiguous", "found", "found rate", "precision",
-           "err med px", "err p95 px", "IoU med", "jitter px", "conf right min/wrong max"]
+           "err med px", "err p95 px", "IoU med", "jitter px", "conf right min/wrong max",
+           f"arm follows/acquires (conf >= {ArmConfig().min_confidence}/{ArmConfig().acquire_min_confidence})"]

@@ -162,6 +162,8 @@ def test_eval_figures_count_found_precision_errors_and_jitter() -> None:
     assert f["jitter_px"]["median"] == pytest.approx(0.4)
     assert f["confidence"]["right"]["n"] == 3 and f["confidence"]["right"]["min"] == pytest.approx(0.01)
     assert f["confidence"]["wrong"]["max"] == pytest.approx(0.4)
+    # the arm follows a tracked pose of confidence >= 0.5 and starts following one >= 0.8: 0.9 and 0.8
+    assert (f["arm_follows"], f["arm_acquires"]) == (2, 2)
 
 
 def test_eval_real_scores_the_iris_of_a_pose_whose_gaze_alone_is_ambiguous() -> None:
@@ -171,13 +173,14 @@ def test_eval_real_scores_the_iris_of_a_pose_whose_gaze_alone_is_ambiguous() -> 
     entry = Entry(image="a.png", limbus=limbus, checked=True)
     iris = EllipseMsg(cx=101.0, cy=80.0, a=30.0, b=28.0, angle_deg=10.0)
     header = Header(seq=0, stamp_ns=1, frame_id="cam0")
-    ambiguous = EyePose(header=header, tracked=False, iris=iris, untracked_reason="ambiguous")
+    ambiguous = EyePose(header=header, tracked=False, iris=iris, untracked_reason="ambiguous", confidence=0.9)
     lost = EyePose(header=header, tracked=False, iris=iris, untracked_reason="low_confidence")
     a, b = score_eye(entry, ambiguous), score_eye(entry, lost)
     assert a.tracked and a.gaze_ambiguous and a.found
     assert not b.tracked and not b.gaze_ambiguous and not b.found and b.right
     f = figures([a, b])
     assert (f["tracked"], f["gaze_ambiguous"], f["found"]) == (1, 1, 1)
+    assert f["arm_follows"] == 0  # nor is an ambiguous pose sent to the arm, however sure its fit
     with pytest.raises(ValueError, match="untracked_reason"):
         EyePose(header=header, tracked=True, center_mm=(0.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0),
                 untracked_reason="ambiguous").validate()
