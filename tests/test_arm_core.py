@@ -14,7 +14,9 @@ from services.arm.core import (
     camera_target,
     eye_in_base,
     gaze_error,
+    lead_pose,
     limit_step,
+    pose_velocity,
     tcp_target,
 )
 from services.common.transforms import (
@@ -165,6 +167,55 @@ def test_limit_step_trapezoid_translation() -> None:
     # Trapezoid: 0.5 s up, 1.5 s at 50 mm/s, 0.5 s down = 2.5 s; then it settles exactly.
     assert t_close == pytest.approx(2.5, abs=0.1)
     assert np.allclose(m.pose[:3, 3], [100.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_limit_step_feeds_a_moving_goals_velocity_forward_within_the_limits() -> None:
+    """A goal moving steadily at 30 mm/s and 8 deg/s: without its velocity fed forward the command trails it by
+    about v^2 / 2 a_max (4.5 mm; 0.8 deg); with it, by a fraction of a millimetre. A goal racing at 500 mm/s is
+    still followed at 50 mm/s at most, the speed changing by a_max dt per tick at most."""
+    lim = Limits(v_max=50.0, w_max=math.radians(20.0), a_max=100.0, alpha_max=math.radians(40.0))
+    dt = 1.0 / 125.0
+
+    def follow(v_mm_s: float, w_deg_s: float, ff: bool, ticks: int = 500) -> tuple[float, float, list[float]]:
+        m, speeds = at_rest(np.eye(4)), []
+        for i in range(1, ticks + 1):
+            before = transform(rpy_to_matrix(0.0, 0.0, math.radians(w_deg_s * (i - 1) * dt)),
+                               np.array([v_mm_s * (i - 1) * dt, 0.0, 0.0]))
+            goal = transform(rpy_to_matrix(0.0, 0.0, math.radians(w_deg_s * i * dt)), np.array([v_mm_s * i * dt, 0, 0]))
+            prev = m.pose
+            m = limit_step(m, goal, lim, dt, pose_velocity(before, goal, dt) if ff else None)
+            speeds.append(float(np.linalg.norm(m.pose[:3, 3] - prev[:3, 3])) / dt)
+        lag_mm, lag_rad = pose_delta(m.pose, goal)
+        return lag_mm, math.degrees(lag_rad), speeds
+
+    lag, lag_deg, _ = follow(30.0, 8.0, ff=False)
+    assert lag > 3.0 and lag_deg > 0.5
+    lag, lag_deg, _ = follow(30.0, 8.0, ff=True)
+    assert lag < 0.5 and lag_deg < 0.1
+    _, _, speeds = follow(500.0, 0.0, ff=True, ticks=200)
+    v = np.array([0.0, *speeds])
+    assert v.max() <= 50.0 + 1e-9 and np.abs(np.diff(v)).max() <= 100.0 * dt + 1e-9
+
+
+def test_lead_pose_moves_on_by_the_velocity_less_its_dead_band_and_at_most_the_cap() -> None:
+    pose = transform(rpy_to_matrix(0.0, 0.0, 0.2), np.array([10.0, 0.0, 0.0]))
+    v, w = np.array([20.0, 0.0, 0.0]), np.array([0.0, 0.0, math.radians(5.0)])
+    led = lead_pose(pose, (v, w), 0.25, 10.0, math.radians(3.0), 4.0, math.radians(1.0))
+    dist, ang = pose_delta(pose, led)
+    assert dist == pytest.approx((20.0 - 4.0) * 0.25) and math.degrees(ang) == pytest.approx((5.0 - 1.0) * 0.25)
+    still = lead_pose(pose, (np.array([3.0, 0.0, 0.0]), np.array([0.0, 0.0, math.radians(0.5)])), 0.25, 10.0,
+                      math.radians(3.0), 4.0, math.radians(1.0))
+    assert np.allclose(still, pose)  # noise inside the dead bands does not move the goal
+    far = lead_pose(pose, (np.array([500.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])), 0.3, 10.0, math.radians(3.0))
+    dist, ang = pose_delta(pose, far)
+    assert dist == pytest.approx(10.0) and math.degrees(ang) == pytest.approx(3.0)
+
+
+def test_pose_velocity_is_the_motion_per_second() -> None:
+    a = transform(rpy_to_matrix(0.0, 0.0, 0.1), np.array([1.0, 2.0, 3.0]))
+    b = transform(rpy_to_matrix(0.0, 0.0, 0.1 + 0.02), np.array([1.5, 2.0, 2.0]))
+    v, w = pose_velocity(a, b, 0.5)
+    assert np.allclose(v, [1.0, 0.0, -2.0]) and np.allclose(w, [0.0, 0.0, 0.04])
 
 
 def test_limit_step_rotation_rate() -> None:

@@ -216,3 +216,32 @@ def test_a_jump_that_is_not_a_clean_saccade_holds_the_arm_until_a_new_enable(cas
     assert rig.node.counters["reacquired"] == 0 and rig.node.counters["rejected.jump"] > 20
     assert rig.moved_since(held) < 0.5
     assert rig.last_state().mode == "holding"
+
+
+def _follow_a_steady_turn(rig: Rig, deg_s: float, seconds: float) -> list[float]:
+    """Turn the gaze steadily about the eyeball centre; the pointing error (deg) after each pose."""
+    errors = []
+    step = 1.0 / 30.0
+    for _ in range(round(seconds / step)):
+        _saccade(rig, deg_s * step)
+        rig.run(step)
+        errors.append(rig.error()[1])
+    return errors
+
+
+def test_an_eye_turning_steadily_is_followed_closely_with_the_goals_motion_fed_forward() -> None:
+    """A gaze turning at 6 deg/s (the camera swinging around the eye at 22 mm/s): a profile that slows to stop at
+    each smoothed goal trails it; with the goal's velocity fed forward and the goal led over the smoothing's lag,
+    the camera keeps up, within the speed limit all the while."""
+    trailing = {}
+    for ff in (False, True):
+        rig = Rig(feedforward=ff, smoothing_tau_s=0.25, max_jump_deg=30.0, max_jump_mm=60.0)
+        rig.enable()
+        rig.run(4.0)
+        start = len(rig.tcp_log)
+        errors = _follow_a_steady_turn(rig, 6.0, 3.0)
+        trailing[ff] = float(np.mean(errors[15:]))  # once the turn is under way
+        assert rig.node.counters["rejected.jump"] == 0
+        assert _max_speed_mm_s(rig, start) <= rig.cfg.v_max_mm_s * 1.02
+    assert trailing[False] > 1.0
+    assert trailing[True] < 0.4 * trailing[False], trailing

@@ -25,6 +25,18 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     mode: Literal["servo", "step"] = "servo"
     control_rate_hz: float = 125.0
     smoothing_tau_s: float = 0.08
+    # servo mode: the smoothed goal's own velocity is fed forward (core.limit_step), so an eye turning steadily is
+    # followed without the stop-at-the-goal profile's lag; the speed and acceleration limits bound the sum
+    feedforward: bool = True
+    # ... and the goal the arm steers to leads the smoothed one by its velocity over the smoothing's lag
+    # (smoothing_tau_s) and the last pose's latency (capture -> arrival by the robot PC's clock, at most
+    # max_pose_age_ms): where the eye is now, not where it was; at most lead_max_mm / lead_max_deg ahead (0 turns
+    # the lead off); the goal's velocity less a dead band (its noise while the eye holds still must not shake the
+    # camera)
+    lead_max_mm: float = 10.0
+    lead_max_deg: float = 3.0
+    lead_deadband_mm_s: float = 4.0
+    lead_deadband_deg_s: float = 1.0
     state_rate_hz: float = 25.0
     base_frame: str = "base"
     # speed / acceleration limits of the TCP
@@ -119,7 +131,8 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                     "target_rate_window_s", "max_follow_error_mm", "max_follow_error_deg", "follow_window_ms")
         check_numbers(self, positive, lambda v: v > 0, "{name}={value} must be a positive finite number",
                       ArmConfigError)
-        check_numbers(self, ("smoothing_tau_s", "step_min_mm", "step_min_deg", "reacquire_after_s",
+        check_numbers(self, ("smoothing_tau_s", "lead_max_mm", "lead_max_deg", "lead_deadband_mm_s",
+                             "lead_deadband_deg_s", "step_min_mm", "step_min_deg", "reacquire_after_s",
                              "reacquire_spread_mm", "reacquire_spread_deg", "reacquire_eyeball_mm"), lambda v: v >= 0,
                       "{name}={value} must be a non-negative finite number", ArmConfigError)
         _in_range("max_clock_skew_ms", self.max_clock_skew_ms, 0.0, 1000.0)

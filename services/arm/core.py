@@ -104,24 +104,31 @@ def _clip_norm(v: FloatArray, limit: float) -> FloatArray:
 
 
 def _limited_velocity(err: FloatArray, v_prev: FloatArray, v_cruise: float, v_max: float, a_max: float,
-                      dt: float) -> FloatArray:
-    """Velocity towards ``err`` away: at most ``v_cruise`` (<= v_max), slowing so it can stop in time, changing by
-    at most a_max*dt per tick, never above v_max, and never overshooting within one tick."""
+                      dt: float, v_goal: FloatArray | None = None) -> FloatArray:
+    """The goal's own velocity ``v_goal`` (if given) plus the velocity towards it, ``err`` away: at most
+    ``v_cruise`` (<= v_max), slowing so it can stop in time, never overshooting within one tick; the sum changing
+    by at most a_max*dt per tick and never above v_max."""
     dist = float(np.linalg.norm(err))
     if dist < _EPS:
         v_des = np.zeros(3)
     else:
         speed = min(v_cruise, math.sqrt(2.0 * a_max * dist), dist / dt)
         v_des = err * (speed / dist)
+    if v_goal is not None:
+        v_des = v_des + v_goal
     return _clip_norm(v_prev + _clip_norm(v_des - v_prev, a_max * dt), v_max)
 
 
-def limit_step(m: Motion, goal: FloatArray, lim: Limits, dt: float) -> Motion:
+def limit_step(m: Motion, goal: FloatArray, lim: Limits, dt: float,
+               goal_velocity: tuple[FloatArray, FloatArray] | None = None) -> Motion:
     """One control tick: move the commanded pose towards ``goal`` within the speed and acceleration limits.
 
     Translation and rotation are synchronized, as in a robot's linear move: the one that would arrive first
     cruises slower, so that both arrive together and the pose stays near the straight interpolation from where
     it is to the goal (an eye-in-hand camera turning towards a target it has not reached yet would look past it).
+    ``goal_velocity`` (linear mm/s, angular rad/s in the base frame; :func:`pose_velocity`) is the goal's own
+    motion, fed forward: a goal moving steadily is followed without the lag a stop-at-the-goal profile has (it
+    moves at speed v only v^2 / 2 a_max behind it: 7 mm at 37 mm/s), and every limit still holds.
     """
     err_t = goal[:3, 3] - m.pose[:3, 3]
     err_r = matrix_to_rotvec(goal[:3, :3] @ m.pose[:3, :3].T)
@@ -129,10 +136,33 @@ def limit_step(m: Motion, goal: FloatArray, lim: Limits, dt: float) -> Motion:
     t_go = max(dist / lim.v_max, ang / lim.w_max)
     v_cruise = lim.v_max if t_go < _EPS else dist / t_go
     w_cruise = lim.w_max if t_go < _EPS else ang / t_go
-    v = _limited_velocity(err_t, m.v, v_cruise, lim.v_max, lim.a_max, dt)
-    w = _limited_velocity(err_r, m.w, w_cruise, lim.w_max, lim.alpha_max, dt)
+    v_goal, w_goal = (None, None) if goal_velocity is None else goal_velocity
+    v = _limited_velocity(err_t, m.v, v_cruise, lim.v_max, lim.a_max, dt, v_goal)
+    w = _limited_velocity(err_r, m.w, w_cruise, lim.w_max, lim.alpha_max, dt, w_goal)
     R = rotvec_to_matrix(w * dt) @ m.pose[:3, :3]
     return Motion(transform(R, m.pose[:3, 3] + v * dt), v, w)
+
+
+def _shrink(v: FloatArray, dead: float) -> FloatArray:
+    """``v`` shortened by ``dead`` (zero if shorter): a dead band with no step at its edge."""
+    n = float(np.linalg.norm(v))
+    return np.zeros(3) if n <= dead else v * (1.0 - dead / n)
+
+
+def lead_pose(pose: FloatArray, velocity: tuple[FloatArray, FloatArray], lead_s: float, max_mm: float,
+              max_rad: float, dead_mm_s: float = 0.0, dead_rad_s: float = 0.0) -> FloatArray:
+    """``pose`` moved on by ``velocity`` (linear mm/s, angular rad/s in the base frame), less its dead bands (the
+    goal's noise at rest), for ``lead_s``: at most ``max_mm`` and ``max_rad`` ahead of it."""
+    v, w = velocity
+    step_t = _clip_norm(_shrink(v, dead_mm_s) * lead_s, max_mm)
+    step_r = _clip_norm(_shrink(w, dead_rad_s) * lead_s, max_rad)
+    return transform(rotvec_to_matrix(step_r) @ pose[:3, :3], pose[:3, 3] + step_t)
+
+
+def pose_velocity(before: FloatArray, after: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    """The linear (mm/s) and angular (rad/s, base frame) velocity that takes pose ``before`` to ``after`` in
+    ``dt`` seconds."""
+    return ((after[:3, 3] - before[:3, 3]) / dt, matrix_to_rotvec(after[:3, :3] @ before[:3, :3].T) / dt)
 
 
 def trapezoid_time(dist: float, v_max: float, a_max: float) -> float:

@@ -57,7 +57,9 @@ from services.arm.core import (
     at_rest,
     eye_in_base,
     gaze_error,
+    lead_pose,
     limit_step,
+    pose_velocity,
     segment_distance,
     tcp_target,
     trapezoid_time,
@@ -123,6 +125,7 @@ class ArmNode:
         self._command_id = ""
         self._command_refused = ""
         self._eye_stamp: tuple[int, int] | None = None  # (stamp_ns, seq) of the last accepted pose
+        self._eye_latency_s = 0.0  # its age on arrival by the robot PC's clock
         self._recent: deque[tuple[int, FloatArray]] = deque()  # accepted targets, (monotonic ns, target)
         self._last_ball: FloatArray | None = None  # the last accepted pose's eyeball centre (base)
         self._jumped: list[tuple[int, FloatArray]] = []  # agreeing targets refused as a jump (monotonic ns, target)
@@ -251,6 +254,9 @@ class ArmNode:
             return self._reject(reason, f"target from eye pose seq={eye.header.seq} rejected: {reason}")
         self._eye, self._eye_ns, self._target = eye_b, now_ns, target
         self._eye_stamp = (eye.header.stamp_ns, eye.header.seq)
+        # how old the pose was on arrival (the pipeline's latency), which the goal's lead makes up for: held until
+        # the next pose, so the lead does not saw with each pose's arrival
+        self._eye_latency_s = min(max((wall_ns - eye.header.stamp_ns) / 1e9, 0.0), self.cfg.max_pose_age_ms / 1e3)
         if self.enabled:
             self._recent.append((now_ns, target))
         self._balls.append((now_ns, ball))
@@ -326,7 +332,7 @@ class ArmNode:
         out = ArmTick()
         limit = self._limit(now_ns, backend)
         if not limit:
-            limit = self._advance(dt, out)
+            limit = self._advance(dt, out, self._eye_latency_s)
         if limit:
             if self._moving:
                 out.commands.append(StopCommand(limit))
@@ -371,15 +377,25 @@ class ArmNode:
             return self._last_reject or safety.STALE_POSE
         return ""
 
-    def _advance(self, dt: float, out: ArmTick) -> str:
-        """Move the commanded pose one tick towards the smoothed target; returns a limit if the
-        command would leave the workspace."""
+    def _advance(self, dt: float, out: ArmTick, latency_s: float = 0.0) -> str:
+        """Move the commanded pose one tick towards the smoothed target (servo: led by its velocity over the
+        smoothing's lag and the poses' latency ``latency_s``); returns a limit if the command would leave the
+        workspace."""
         assert self._target is not None and self._goal is not None and self._backend is not None
-        tau = self.cfg.smoothing_tau_s
+        cfg = self.cfg
+        tau = cfg.smoothing_tau_s
+        before = self._goal
         self._goal = interpolate(self._goal, self._target, 1.0 if tau == 0 else 1.0 - math.exp(-dt / tau))
-        if self.cfg.mode == "servo":
+        if cfg.mode == "servo":
             motion = self._motion or at_rest(self._backend.tcp)
-            motion = limit_step(motion, self._goal, self.limits, dt)
+            goal = self._goal
+            ff = None
+            # the goal's motion is fed forward only while the arm follows it (a first move starts from rest)
+            if cfg.feedforward and self._motion is not None:
+                ff = pose_velocity(before, self._goal, dt)
+                goal = lead_pose(self._goal, ff, tau + latency_s, cfg.lead_max_mm, math.radians(cfg.lead_max_deg),
+                                 cfg.lead_deadband_mm_s, math.radians(cfg.lead_deadband_deg_s))
+            motion = limit_step(motion, goal, self.limits, dt, ff)
             reason = safety.check_pose_in_space(motion.pose, self.cfg, self.T_tcp_cam)
             if reason:
                 return reason
