@@ -1,10 +1,8 @@
 """Training samples from annotated real images (training split only): each draw places one real eye in a
 new frame at a random scale (iris from a few % of the frame height to a close-up that fills it),
-rotation, position and aspect, over a plausible background, recolours the iris inside its limbus now and
-then (a dark-brown iris barely darker than its pupil, or a lighter one: the detector must box the limbus,
-never the pupil), then applies what a real camera does: white balance, gamma, contrast, blur (focus and
-motion), low light, noise, JPEG, grayscale, and cut-outs by instrument-, swab- and drape-shaped occluders
-and glare spots. Boxes follow the limbus ellipse (the iris
+rotation, position and aspect, over a plausible background, then applies what a real camera does:
+white balance, gamma, contrast, blur (focus and motion), noise, JPEG, grayscale, and cut-outs by
+instrument-, swab- and drape-shaped occluders and glare spots. Boxes follow the limbus ellipse (the iris
 box is the ellipse's box clipped to the eye region, as the renderer gives it).
 """
 
@@ -157,33 +155,10 @@ def occlude(rng: np.random.Generator, img: Image, lim: Ellipse | None) -> None:
             cv2.circle(img, (int(ox), int(oy)), rad, (255, 255, 255), -1, cv2.LINE_AA)
 
 
-def recolour_iris(rng: np.random.Generator, img: Image, lim: Ellipse) -> None:
-    """In place: the iris inside the limbus (feathered, the pupil and all) scaled towards a new colour and
-    brightness: mostly darker (a dark-brown iris whose pupil barely stands out), sometimes lighter."""
-    h, w = img.shape[:2]
-    mask = np.zeros((h, w), np.float32)
-    cv2.ellipse(mask, ((lim.cx, lim.cy), (2 * lim.a * 0.97, 2 * lim.b * 0.97), lim.angle_deg), 1.0, -1,
-                cv2.LINE_AA)
-    mask = cv2.GaussianBlur(mask, (0, 0), max(0.6, 0.04 * lim.a))[:, :, None]
-    if rng.random() < 0.7:
-        gain = _u(rng, 0.3, 0.75)  # darker: the stroma's texture and the pupil's edge fade towards black
-        tint = np.array([_u(rng, 0.6, 0.9), _u(rng, 0.75, 1.0), 1.0], np.float32)  # brown (BGR)
-    else:
-        gain = _u(rng, 1.15, 1.6)
-        tint = np.array([_u(rng, 0.8, 1.25), _u(rng, 0.85, 1.15), _u(rng, 0.75, 1.1)], np.float32)
-    f = img.astype(np.float32)
-    grey = f.mean(axis=2, keepdims=True)
-    new = np.clip((0.5 * f + 0.5 * grey) * gain * tint, 0, 255)
-    img[:] = (f * (1 - mask) + new * mask).astype(np.uint8)
-
-
 def camera(rng: np.random.Generator, img: Image) -> Image:
-    """White balance, gamma, contrast, blur, low light, noise, JPEG, grayscale."""
+    """White balance, gamma, contrast, blur, noise, JPEG, grayscale."""
     f = img.astype(np.float32) / 255.0
     f *= np.array([_u(rng, 0.7, 1.3), _u(rng, 0.85, 1.15), _u(rng, 0.7, 1.3)], np.float32)
-    low_light = rng.random() < 0.15
-    if low_light:  # a dim room: a webcam's gain lifts the signal and its noise
-        f *= _u(rng, 0.25, 0.6)
     f = np.clip(f, 0, 1) ** _log_u(rng, 0.6, 1.7)
     f = np.clip((f - 0.5) * _log_u(rng, 0.6, 1.4) + 0.5 + _u(rng, -0.15, 0.15), 0, 1)
     out = (f * 255).astype(np.uint8)
@@ -196,9 +171,8 @@ def camera(rng: np.random.Generator, img: Image) -> Image:
         rot = cv2.getRotationMatrix2D((k / 2 - 0.5, k / 2 - 0.5), _u(rng, 0, 180), 1.0)
         kern = np.asarray(cv2.warpAffine(kern, rot, (k, k)), np.float32)
         out = cv2.filter2D(out, -1, kern / max(kern.sum(), 1e-6))
-    if low_light or rng.random() < 0.7:
-        sigma = _u(rng, 4, 14) if low_light else _u(rng, 1, 10)
-        out = np.clip(out + rng.normal(0, sigma, out.shape), 0, 255).astype(np.uint8)
+    if rng.random() < 0.7:
+        out = np.clip(out + rng.normal(0, _u(rng, 1, 10), out.shape), 0, 255).astype(np.uint8)
     if rng.random() < 0.2:
         g = cv2.cvtColor(out, cv2.COLOR_BGR2GRAY)
         out = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
@@ -216,8 +190,6 @@ def real_sample(rng: np.random.Generator, eyes: list[RealEye], size_hint: int) -
     pool = [e for e in eyes if e.source == src]
     eye = pool[int(rng.integers(len(pool)))]
     img, lim, box = place(rng, eye, size_hint)
-    if lim is not None and rng.random() < 0.3:
-        recolour_iris(rng, img, lim)
     if rng.random() < 0.5:
         occlude(rng, img, lim)
     img = camera(rng, img)
@@ -245,8 +217,7 @@ class RealSampler:
         digest = hashlib.sha1()
         for e in eyes:
             digest.update(e.image.tobytes() + repr((e.limbus, e.eye_box)).encode())
-        # v2: iris recolouring and low light (a set rendered by an older sampler is not reused)
-        self.__qualname__ = f"real_v2_{len(eyes)}_{digest.hexdigest()[:10]}"
+        self.__qualname__ = f"real_{len(eyes)}_{digest.hexdigest()[:10]}"
 
     def __call__(self, rng: np.random.Generator, size_hint: int) -> Sample:
         return real_sample(rng, self.eyes, size_hint)
