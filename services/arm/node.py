@@ -393,8 +393,13 @@ class ArmNode:
             # the goal's motion is fed forward only while the arm follows it (a first move starts from rest)
             if cfg.feedforward and self._motion is not None:
                 ff = pose_velocity(before, self._goal, dt)
-                goal = lead_pose(self._goal, ff, tau + latency_s, cfg.lead_max_mm, math.radians(cfg.lead_max_deg),
-                                 cfg.lead_deadband_mm_s, math.radians(cfg.lead_deadband_deg_s))
+                # led only in pursuit: catching up with a far target (an acquisition, a saccade's take-up) the goal
+                # races towards it, and leading by that speed would aim past it
+                gap_mm, gap_rad = pose_delta(self._goal, self._target)
+                if gap_mm <= cfg.lead_max_mm and math.degrees(gap_rad) <= cfg.lead_max_deg:
+                    goal = lead_pose(self._goal, ff, tau + latency_s, cfg.lead_max_mm,
+                                     math.radians(cfg.lead_max_deg), cfg.lead_deadband_mm_s,
+                                     math.radians(cfg.lead_deadband_deg_s))
             motion = limit_step(motion, goal, self.limits, dt, ff)
             reason = safety.check_pose_in_space(motion.pose, self.cfg, self.T_tcp_cam)
             if reason:
