@@ -245,3 +245,18 @@ def test_an_eye_turning_steadily_is_followed_closely_with_the_goals_motion_fed_f
         assert _max_speed_mm_s(rig, start) <= rig.cfg.v_max_mm_s * 1.02
     assert trailing[False] > 1.0
     assert trailing[True] < 0.4 * trailing[False], trailing
+
+
+def test_the_lead_does_not_carry_the_camera_past_an_eye_that_stops() -> None:
+    """After a 6 deg/s turn the eye stops: the goal's lead falls away with its velocity, the camera overshoots the
+    gaze by a fraction of a degree at most and settles on it."""
+    rig = Rig(smoothing_tau_s=0.25, max_jump_deg=30.0, max_jump_mm=60.0)
+    rig.enable()
+    rig.run(4.0)
+    _follow_a_steady_turn(rig, 6.0, 2.0)
+    after = []
+    for _ in range(60):  # 2 s of the eye holding still
+        rig.run(1.0 / 30.0)
+        after.append(rig.error()[1])
+    assert max(after) < 0.6, max(after)
+    assert after[-1] < 0.1 and abs(rig.error()[0] - rig.cfg.standoff_mm) < 0.5
