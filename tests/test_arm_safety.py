@@ -253,6 +253,13 @@ def test_low_confidence_never_moves() -> None:
     _rejecting_rig("low_confidence", lambda m: msgspec.structs.replace(m, confidence=0.3))
 
 
+def test_the_state_names_refused_poses_while_they_arrive_and_staleness_once_none_do() -> None:
+    rig = _rejecting_rig("low_confidence", lambda m: msgspec.structs.replace(m, confidence=0.3))
+    rig.sending = False
+    rig.run(0.5)  # no pose at all for longer than stale_ms
+    assert rig.last_state().limit == "stale_pose" and rig.last_state().mode == "idle"
+
+
 def test_nan_pose_never_moves() -> None:
     _rejecting_rig("invalid_pose", lambda m: msgspec.structs.replace(m, center_mm=(math.nan, 0.0, 200.0)))
 

@@ -126,6 +126,7 @@ class ArmNode:
         self._command_refused = ""
         self._eye_stamp: tuple[int, int] | None = None  # (stamp_ns, seq) of the last accepted pose
         self._eye_latency_s = 0.0  # its age on arrival by the robot PC's clock
+        self._eye_rx_ns: int | None = None  # when the last eye pose arrived, accepted or not
         self._recent: deque[tuple[int, FloatArray]] = deque()  # accepted targets, (monotonic ns, target)
         self._last_ball: FloatArray | None = None  # the last accepted pose's eyeball centre (base)
         self._jumped: list[tuple[int, FloatArray]] = []  # agreeing targets refused as a jump (monotonic ns, target)
@@ -141,6 +142,7 @@ class ArmNode:
         self.counters[f"received.{topic}"] += 1
         if topic == "eye":
             if isinstance(msg, EyePose):
+                self._eye_rx_ns = now_ns
                 return self._on_eye(msg, now_ns, wall)
         elif topic == "arm/enable":
             if isinstance(msg, ArmEnable):
@@ -374,6 +376,9 @@ class ArmNode:
         if not self.enabled:
             return self._fault or safety.NOT_ENABLED
         if not self._acquired or safety.is_stale(self._eye_ns, now_ns, self.cfg):
+            # poses that keep arriving but are refused hold it for their reason; none arriving, for staleness
+            if safety.is_stale(self._eye_rx_ns, now_ns, self.cfg):
+                return safety.STALE_POSE
             return self._last_reject or safety.STALE_POSE
         return ""
 
