@@ -27,8 +27,10 @@ Rules (see :mod:`services.arm.safety` for their names):
   that agree with each other for ``reacquire_after_s``, each sure and with its implied eyeball centre where the
   last accepted pose had it; then every other limit still applies);
 - with no accepted pose for ``stale_ms`` the arm stops; ``ArmState.limit`` then names the last
-  rejection reason, or ``stale_pose``;
-- the commanded pose moves towards the smoothed target within the speed/acceleration limits;
+  rejection reason while refused poses keep arriving, and ``stale_pose`` once none has arrived for ``stale_ms``;
+- the commanded pose moves towards the smoothed target within the speed/acceleration limits; in servo mode the
+  smoothed target's velocity is fed forward and, in pursuit, the goal is led by it over the smoothing's lag and the
+  poses' latency (``feedforward``, at most ``lead_max_mm``/``lead_max_deg`` ahead), within the same limits;
 - the pose stage is the one gaze estimator; the arm checks each pose against the recently accepted ones: the
   eye turns about an eyeball centre that stays put in the base frame while the camera moves, so a pose whose
   implied eyeball centre lies more than ``consistency_mm`` from theirs is held back (``inconsistent_pose``).
