@@ -106,7 +106,7 @@ def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) 
         stamp = (exposure or wall) if cfg.stamp == "wall" else round(node.seq * 1e9 / media_rate)
         outs = node.frame(frame, stamp)
         truth = getattr(source, "last_truth", None)
-        if truth is not None:
+        if truth is not None and outs:
             outs.append(("truth", truth_message(truth, outs[-1][1].header)))
         publish_traced(svc, "capture", outs, wall)
         if cfg.ack and not svc.wait_ack(cfg.ack, node.seq - 1, cfg.ack_timeout_s):

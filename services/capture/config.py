@@ -30,6 +30,12 @@ class CaptureConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     #: services whose liveliness must be visible before the first frame (a whole graph is listening)
     wait_alive: list[str] = msgspec.field(default_factory=list)
     wait_alive_s: float = 30.0
+    #: a live camera (``camera:``) that repeats its last frame this many times in a row has frozen (a sensor's
+    #: noise never repeats): its frames are not published until the picture changes, so the eye pose goes stale and the
+    #: arm stops; a frozen view with fresh stamps would otherwise keep an eye pose fixed in the moving camera's
+    #: frame, a target that walks away with the camera. Replays and still images repeat frames by design and are
+    #: not checked. 0 = off
+    frozen_after_frames: int = 15
 
     def validate(self) -> None:
         if ":" not in self.source:
@@ -41,6 +47,8 @@ class CaptureConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             raise ValueError(f"frames {self.frames} must be >= 0")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality {self.jpeg_quality} must be in 1..100")
+        if self.frozen_after_frames < 0:
+            raise ValueError(f"frozen_after_frames {self.frozen_after_frames} must be >= 0 (0 = off)")
         if self.camera_info_every < 1:
             raise ValueError(f"camera_info_every {self.camera_info_every} must be >= 1")
         if self.ack_timeout_s <= 0:

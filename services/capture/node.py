@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import logging
 
 import cv2
 import msgspec
@@ -11,6 +12,16 @@ import numpy as np
 from schemas import CameraCalibration, Header, Message
 from services.capture.config import CaptureConfig
 from services.common.images import Frame, frame_to_jpeg, frame_to_raw
+
+log = logging.getLogger("irisnav.capture")
+
+#: sources whose frames come from a sensor (each one new, with its own noise)
+LIVE_PREFIX = "camera:"
+
+
+def frame_sample(frame: Frame) -> Frame:
+    """Every 4th pixel of every 4th row: a live sensor's noise changes it from frame to frame."""
+    return np.ascontiguousarray(frame[::4, ::4])
 
 
 def is_gray(frame: Frame) -> bool:
@@ -27,6 +38,29 @@ class CaptureNode:
         self.seq = 0
         self.counters: collections.Counter[str] = collections.Counter()
         self._mono: bool | None = None if config.pixel_format == "auto" else config.pixel_format == "mono8"
+        self._check_frozen = config.frozen_after_frames > 0 and config.source.startswith(LIVE_PREFIX)
+        self._last_sample: Frame | None = None
+        self._repeats = 0  # frames in a row identical to the one before
+
+    def frozen(self, frame: Frame) -> bool:
+        """Whether a live camera has now repeated its frame ``frozen_after_frames`` times in a row (see
+        :class:`CaptureConfig`); compared on a sample of the pixels (:func:`frame_sample`)."""
+        if not self._check_frozen:
+            return False
+        n = self.config.frozen_after_frames
+        was = self._repeats >= n
+        sample = frame_sample(frame)
+        last = self._last_sample
+        same = last is not None and last.shape == sample.shape and bool(np.array_equal(last, sample))
+        self._repeats = self._repeats + 1 if same else 0
+        self._last_sample = sample
+        now = self._repeats >= n
+        if now and not was:
+            log.warning("capture: %d identical frames in a row from %s: the camera has frozen; not publishing "
+                        "until the picture changes", n + 1, self.config.source)
+        elif was and not now:
+            log.warning("capture: the picture from %s changes again; publishing", self.config.source)
+        return now
 
     def _pixels(self, frame: Frame) -> Frame:
         """The frame in the configured pixel format (mono decided on the first frame for "auto")."""
@@ -39,8 +73,12 @@ class CaptureNode:
         return frame
 
     def frame(self, frame: Frame, stamp_ns: int) -> list[tuple[str, Message]]:
-        """Number the frame, stamp it, and emit camera_info first (on frame 0 and every N frames)."""
+        """Number the frame, stamp it, and emit camera_info first (on frame 0 and every N frames); nothing for the
+        frames of a frozen live camera (:meth:`frozen`)."""
         frame = self._pixels(frame)
+        if self.frozen(frame):
+            self.counters["frozen"] += 1
+            return []
         header = Header(seq=self.seq, stamp_ns=stamp_ns, frame_id=self.config.frame_id)
         out: list[tuple[str, Message]] = []
         if self.calibration is not None and self.seq % self.config.camera_info_every == 0:
