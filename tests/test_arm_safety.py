@@ -290,7 +290,7 @@ def test_target_outside_workspace_never_moves() -> None:
 
 
 def test_jump_is_rejected_and_the_arm_holds() -> None:
-    rig = Rig()
+    rig = Rig(max_eyeball_drift_mm=1000.0)  # the jump rule alone (a 40 mm move also trips the drift bound)
     rig.enable()
     rig.run(6.0)
     held = rig.tcp

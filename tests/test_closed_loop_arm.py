@@ -260,3 +260,30 @@ def test_the_lead_does_not_carry_the_camera_past_an_eye_that_stops() -> None:
         after.append(rig.error()[1])
     assert max(after) < 0.6, max(after)
     assert after[-1] < 0.1 and abs(rig.error()[0] - rig.cfg.standoff_mm) < 0.5
+
+
+@pytest.mark.parametrize("offset_mm", [0.5, 8.0])
+def test_a_pose_stream_that_walks_the_eye_away_holds_the_arm_within_the_drift_bound(offset_mm: float) -> None:
+    """The eye pose of a view frozen with fresh stamps stays fixed in the moving camera's frame: the target walks
+    away with the camera, creeping (too slowly for the eyeball-centre check) or in steps the check takes up as
+    lasting changes. Once the implied eyeball centre is max_eyeball_drift_mm from where it was when the arm took
+    the eye, the arm holds (``eyeball_drift``) until a new enable."""
+    rig = Rig()
+    rig.enable()
+    rig.run(4.0)  # on target
+    frozen: dict[str, EyePose] = {}
+
+    def stuck(msg: EyePose) -> EyePose:
+        if "pose" not in frozen:
+            shifted = (msg.center_mm[0] + offset_mm, msg.center_mm[1], msg.center_mm[2])
+            frozen["pose"] = msgspec.structs.replace(msg, center_mm=shifted)
+        return msgspec.structs.replace(frozen["pose"], header=msg.header)
+
+    start = rig.tcp
+    rig.eye_override = stuck
+    rig.run(12.0)
+    assert rig.node.counters[f"rejected.{safety.EYEBALL_DRIFT}"] > 10
+    assert pose_delta(start, rig.tcp)[0] < rig.cfg.max_eyeball_drift_mm + 10.0
+    late = rig.tcp
+    rig.run(2.0)
+    assert pose_delta(late, rig.tcp)[0] < 0.1 and rig.last_state().limit == safety.EYEBALL_DRIFT

@@ -310,8 +310,9 @@ def test_a_robot_that_does_not_follow_is_stopped(mode: str) -> None:
 def test_small_steps_cannot_walk_the_target_away() -> None:
     """Poses 24 mm apart (each under the 25 mm jump limit) at the pose rate: the target may move at most the jump
     allowance plus max_target_speed_mm_s per second, not 24 mm per pose. (The rate rule alone: with the default
-    consistency check these poses, whose eyeball centre moves 24 mm a pose, are held back before it.)"""
-    rig = RedRig(consistency_mm=1000.0)
+    consistency check and drift bound these poses, whose eyeball centre moves 24 mm a pose, are held back before
+    it.)"""
+    rig = RedRig(consistency_mm=1000.0, max_eyeball_drift_mm=1000.0)
     rig.enable()
     rig.run(5.0)
     start = pose_from_msg(rig.targets[-1].tcp)

@@ -68,6 +68,11 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # lasting change (the head moved) taken up, still subject to every other rule (the jump limits among them)
     consistency_mm: float = 5.0
     consistency_window_s: float = 0.5
+    # ... and however slowly, the implied eyeball centre may move at most max_eyeball_drift_mm from where it was
+    # when the arm took the eye after an enable (a head on a head rest barely moves): a pose stream that walks the
+    # eye away step by step (a view frozen with fresh stamps keeps the pose fixed in the moving camera's frame) is
+    # held (``eyeball_drift``) until a new enable
+    max_eyeball_drift_mm: float = 20.0
     # geometry limits
     workspace_min_mm: Vec3 = (-700.0, -700.0, -100.0)
     workspace_max_mm: Vec3 = (700.0, 700.0, 900.0)
@@ -126,7 +131,7 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                     "a_max_mm_s2", "alpha_max_deg_s2", "stale_ms", "min_eye_distance_mm", "max_jump_mm",
                     "max_jump_deg", "connect_timeout_s", "call_timeout_s", "reconnect_initial_s",
                     "reconnect_max_s", "rtde_frequency_hz", "robot_state_stale_ms", "stop_decel_mm_s2",
-                    "consistency_mm", "consistency_window_s",
+                    "consistency_mm", "consistency_window_s", "max_eyeball_drift_mm",
                     "max_pose_age_ms", "command_max_age_s", "max_target_speed_mm_s", "max_target_rate_deg_s",
                     "target_rate_window_s", "max_follow_error_mm", "max_follow_error_deg", "follow_window_ms")
         check_numbers(self, positive, lambda v: v > 0, "{name}={value} must be a positive finite number",

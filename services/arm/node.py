@@ -33,7 +33,9 @@ Rules (see :mod:`services.arm.safety` for their names):
   poses' latency (``feedforward``, at most ``lead_max_mm``/``lead_max_deg`` ahead), within the same limits;
 - the pose stage is the one gaze estimator; the arm checks each pose against the recently accepted ones: the
   eye turns about an eyeball centre that stays put in the base frame while the camera moves, so a pose whose
-  implied eyeball centre lies more than ``consistency_mm`` from theirs is held back (``inconsistent_pose``).
+  implied eyeball centre lies more than ``consistency_mm`` from theirs is held back (``inconsistent_pose``), and
+  one whose implied eyeball centre is more than ``max_eyeball_drift_mm`` from where it was when the arm took the
+  eye after the enable holds the arm (``eyeball_drift``) until a new enable.
 """
 
 from __future__ import annotations
@@ -109,6 +111,7 @@ class ArmNode:
         self._target: FloatArray | None = None  # last accepted target TCP
         self._goal: FloatArray | None = None  # the smoothed target the arm heads for
         self._acquired = False  # a target was accepted since the last enable
+        self._ball_ref: FloatArray | None = None  # the implied eyeball centre when it was (max_eyeball_drift_mm)
         self._motion: Motion | None = None
         self._moving = False
         self._last_move: FloatArray | None = None
@@ -184,6 +187,7 @@ class ArmNode:
             self._reject(reason, f"enable{who} (command {cid!r}) refused: {reason}")
             return
         self.estop, self.enabled, self._acquired, self._balls = False, True, False, deque()
+        self._ball_ref = None
         self._fault, self._recent, self._eye_stamp, self._jumped = "", deque(), None, []
         self._applied(cid)
         self.counters["enabled"] += 1
@@ -230,6 +234,11 @@ class ArmNode:
         if reason:
             return self._reject(reason, f"eye pose seq={eye.header.seq} rejected: {reason} (its eyeball centre is "
                                         f"more than {self.cfg.consistency_mm} mm from the recent poses')")
+        if self.enabled and self._ball_ref is not None and \
+                float(np.linalg.norm(ball - self._ball_ref)) > self.cfg.max_eyeball_drift_mm:
+            return self._reject(safety.EYEBALL_DRIFT, f"eye pose seq={eye.header.seq} rejected: its eyeball centre "
+                                                      f"is more than {self.cfg.max_eyeball_drift_mm} mm from where it "
+                                                      "was when the arm took the eye; re-enable to take it there")
         eye_b = eye_in_base(T_base_cam, np.array(eye.center_mm), np.array(eye.normal))
         target = tcp_target(eye_b, T_base_tcp, self.T_tcp_cam, self.cfg.standoff_mm)
         reference = self._target if self.enabled and self._acquired else None
@@ -268,6 +277,8 @@ class ArmNode:
         self._last_reject = self._last_logged = ""
         if self._goal is None or not self._acquired:
             self._goal = target
+        if self.enabled and not self._acquired:
+            self._ball_ref = ball
         self._acquired = self._acquired or self.enabled
         self.counters["accepted"] += 1
         self.counters["published.arm/target"] += 1

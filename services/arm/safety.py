@@ -34,6 +34,7 @@ TARGET_RATE = "target_rate"
 ORIENTATION = "orientation"
 NOT_FOLLOWING = "not_following"
 INCONSISTENT = "inconsistent_pose"
+EYEBALL_DRIFT = "eyeball_drift"
 UNSURE_ACQUIRE = "unsure_acquire"
 # operator commands refused
 DUPLICATE_COMMAND = "duplicate_command"
