@@ -71,7 +71,7 @@ class ArmConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # ... and however slowly, the implied eyeball centre may move at most max_eyeball_drift_mm from where it was
     # when the arm took the eye after an enable (a head on a head rest barely moves): a pose stream that walks the
     # eye away step by step (a view frozen with fresh stamps keeps the pose fixed in the moving camera's frame) is
-    # held (``eyeball_drift``) until a new enable
+    # refused (``eyeball_drift``): the arm holds while they are that far, and a new enable takes the eye where it is
     max_eyeball_drift_mm: float = 20.0
     # geometry limits
     workspace_min_mm: Vec3 = (-700.0, -700.0, -100.0)

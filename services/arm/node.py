@@ -35,7 +35,8 @@ Rules (see :mod:`services.arm.safety` for their names):
   eye turns about an eyeball centre that stays put in the base frame while the camera moves, so a pose whose
   implied eyeball centre lies more than ``consistency_mm`` from theirs is held back (``inconsistent_pose``), and
   one whose implied eyeball centre is more than ``max_eyeball_drift_mm`` from where it was when the arm took the
-  eye after the enable holds the arm (``eyeball_drift``) until a new enable.
+  eye after the enable is refused (``eyeball_drift``: the arm holds while they are that far; a new enable takes the
+  eye where it is).
 """
 
 from __future__ import annotations
