@@ -50,6 +50,7 @@ from services.pose.config import PoseConfig
 from services.pose.node import AMBIGUOUS, PoseNode
 
 PHOTO_CLIP = 3
+ARM = ArmConfig()  # the arm's confidence thresholds, as it runs by default
 
 
 @dataclass
@@ -170,7 +171,6 @@ def figures(scored: Sequence[Scored], moves: Sequence[float] | None = None) -> d
     ious = [ellipse_iou(s.estimate, s.entry.limbus) for s in tracked if s.estimate and s.entry.limbus]
     right_c = [s.confidence for s in scored if s.estimate is not None and s.right]
     wrong_c = [s.confidence for s in scored if s.estimate is not None and not s.right]
-    arm = ArmConfig()
     posed = [s for s in tracked if not s.gaze_ambiguous]  # the arm never gets an ambiguous pose
 
     def r(v: float | None, n: int = 3) -> float | None:
@@ -184,8 +184,8 @@ def figures(scored: Sequence[Scored], moves: Sequence[float] | None = None) -> d
         "per_image": per_image,
         "images": len(scored), "with_limbus": len(with_limbus), "tracked": len(tracked), "found": len(found),
         "gaze_ambiguous": sum(1 for s in tracked if s.gaze_ambiguous),
-        "arm_follows": sum(1 for s in posed if s.confidence >= arm.min_confidence),
-        "arm_acquires": sum(1 for s in posed if s.confidence >= arm.acquire_min_confidence),
+        "arm_follows": sum(1 for s in posed if s.confidence >= ARM.min_confidence),
+        "arm_acquires": sum(1 for s in posed if s.confidence >= ARM.acquire_min_confidence),
         "found_rate": r(len(found) / len(with_limbus)) if with_limbus else None,
         "precision": r(len(found) / len(tracked)) if tracked else None,
         "tracked_without_limbus": sum(1 for s in tracked if s.entry.limbus is None),
@@ -292,4 +292,4 @@ def rows_of(figs: dict[str, Any]) -> list[list[Any]]:
 
 HEADERS = ["set/split", "images", "tracked", "of them gaze ambiguous", "found", "found rate", "precision",
            "err med px", "err p95 px", "IoU med", "jitter px", "conf right min/wrong max",
-           f"arm follows/acquires (conf >= {ArmConfig().min_confidence}/{ArmConfig().acquire_min_confidence})"]
+           f"arm follows/acquires (conf >= {ARM.min_confidence}/{ARM.acquire_min_confidence})"]

@@ -75,10 +75,10 @@ class CaptureNode:
     def frame(self, frame: Frame, stamp_ns: int) -> list[tuple[str, Message]]:
         """Number the frame, stamp it, and emit camera_info first (on frame 0 and every N frames); nothing for the
         frames of a frozen live camera (:meth:`frozen`)."""
-        frame = self._pixels(frame)
-        if self.frozen(frame):
+        if self.frozen(frame):  # before any work on it
             self.counters["frozen"] += 1
             return []
+        frame = self._pixels(frame)
         header = Header(seq=self.seq, stamp_ns=stamp_ns, frame_id=self.config.frame_id)
         out: list[tuple[str, Message]] = []
         if self.calibration is not None and self.seq % self.config.camera_info_every == 0:
