@@ -153,7 +153,17 @@ def test_gaze_fusion_pulls_a_frontal_normal_to_the_eyeball_direction_and_gates_a
     far = Eyeball(ball.center + np.array([8.0, 0.0, 0.0]), 0.01, 0.0)
     g = fuse_gaze(center, noisy, 60.0, far, T, DEPTH, p)
     assert g.disagree and not g.fused and np.allclose(g.normal, noisy)
-    assert not fuse_gaze(center, noisy, 60.0, None, T, DEPTH, p).fused
+    # ... and the normal, head on, is the less sure of the two: nothing says it is the right one (the node
+    # publishes such a pose untracked)
+    assert g.unresolved and g.ellipse_sigma_rad > g.direction_sigma_rad
+    # from an oblique view the normal is sure (0.6 deg) and a loosely known centre (1.2 mm: 6.6 deg) 6 mm off
+    # disagrees with it: the normal is reported, resolved
+    oblique = rpy_to_matrix(math.radians(30.0), 0.0, 0.0) @ truth
+    loose = Eyeball(center - DEPTH * oblique + np.array([6.0, 0.0, 0.0]), 1.2**2, 0.0)
+    g = fuse_gaze(center, oblique, 60.0, loose, T, DEPTH, p)
+    assert g.disagree and not g.unresolved and np.allclose(g.normal, oblique)
+    none = fuse_gaze(center, noisy, 60.0, None, T, DEPTH, p)
+    assert not none.fused and not none.unresolved and none.direction_sigma_rad == math.inf
 
 
 def test_a_coin_flip_counts_only_where_the_other_pick_would_move_the_reported_gaze() -> None:

@@ -292,12 +292,17 @@ def test_jump_lowers_confidence_and_resets_the_filter() -> None:
     jumped = one_eye(node, fit_for(3, EYEBALL + np.array([12.0, 0.0, 0.0]), n))
     assert not jumped.tracked and jumped.iris is not None and node.counters["untracked.low_confidence"] == 1
     assert node.counters["filter_reset"] == 2  # first frame and the jump
-    # the next frame agrees with the new place: tracked again, exactly there, at half the confidence while the
-    # tracked eyeball centre (12 mm away) disagrees with it
-    after = one_eye(node, fit_for(4, EYEBALL + np.array([12.0, 0.0, 0.0]), n))
-    assert after.tracked and after.center_mm is not None and 0.4 < after.confidence < 0.5
-    assert node.counters["gaze.disagree"] == 2  # the jumped frame and this one
-    assert np.linalg.norm(np.array(after.center_mm) - (EYEBALL + [12.0, 0.0, 0.0] + DEPTH * n)) < 1e-6
+    # the next frames agree with the new place, but the tracked eyeball centre (12 mm away) disagrees with them,
+    # and it is the surer of the two: which is wrong (a moved head, or a mis-fit) nothing tells, so they are lost
+    # (untracked.gaze_disagree) until the centre has started anew from them; then tracked again, exactly there
+    moved = EYEBALL + np.array([12.0, 0.0, 0.0])
+    after = [one_eye(node, fit_for(seq, moved, n)) for seq in range(4, 14)]
+    lost = [p for p in after if not p.tracked]
+    assert lost and all(p.untracked_reason == "gaze_disagree" and p.iris is not None for p in lost)
+    assert len(lost) <= 8 and all(p.tracked for p in after[len(lost):])  # a quarter of a second, then followed
+    assert node.counters["untracked.gaze_disagree"] == len(lost)
+    assert after[-1].confidence > 0.8 and after[-1].center_mm is not None
+    assert np.linalg.norm(np.array(after[-1].center_mm) - (moved + DEPTH * n)) < 1e-6
 
 
 def test_config_validation_names_the_field() -> None:

@@ -47,6 +47,11 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       the centre's variance and ``iris_center_sigma_mm``), when they agree within ``gaze_gate_sigmas`` combined
       sigmas plus ``gaze_gate_floor_deg`` (see ``core.fuse_gaze``); the pose reports the result's expected
       error as ``gaze_sigma_deg``; a disagreement halves the confidence.
+    - ``untrack_unresolved``: where the two disagree and the ellipse's normal is the less sure of them (near
+      frontal views: the first frame a lid touches the limbus squashes the ellipse by under a pixel and tilts its
+      normal by 5-10 deg), the pose is published untracked (``untracked.gaze_disagree``) rather than the normal
+      alone: nothing says which of the two is wrong. After a moved head the tracked centre starts anew from the
+      oblique views that agree with each other (a quarter of a second), then the pose is tracked again.
     - ``min_confidence``: a pose less sure than this (fit x ambiguity x consistency x gaze agreement) is published
       untracked (``untracked.low_confidence``). Off (0) by default: the fit's own gate is calibrated on real
       images, and the product's other factors fall on real fits that are right (0.1 lost 22 of 25 right
@@ -82,6 +87,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     filter_reset_jump_deg: float = 20.0
     consistency_mm: float = 2.0
     min_confidence: float = 0.0
+    untrack_unresolved: bool = True
     min_ambiguity_margin: float = 0.5
     camera_pose_max_gap_ms: float = 100.0
     eyeball_update_apart_mm: float = 2.0

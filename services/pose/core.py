@@ -333,14 +333,23 @@ def update_eyeball(ball: Eyeball | None, sample: Eyeball | None, t_s: float, p: 
 @dataclass(frozen=True)
 class Gaze:
     """The gaze normal to report (camera frame), its expected error (rad), whether the tracked eyeball centre
-    took part (``fused``) or disagreed with the ellipse's normal (``disagree``), and the ellipse normal's own
-    expected error (``ellipse_sigma_rad``)."""
+    took part (``fused``) or disagreed with the ellipse's normal (``disagree``), the ellipse normal's own
+    expected error (``ellipse_sigma_rad``) and that of the direction from the tracked eyeball centre
+    (``direction_sigma_rad``; infinite without one)."""
 
     normal: FloatArray
     sigma_rad: float
     fused: bool
     disagree: bool
     ellipse_sigma_rad: float
+    direction_sigma_rad: float = math.inf
+
+    @property
+    def unresolved(self) -> bool:
+        """The two disagree and the ellipse's normal is the less sure of them (a near-frontal view, where a lid
+        or an edge nudging the ellipse's axes by a fraction of a pixel tilts its normal by degrees): the normal
+        alone would be reported, and nothing says it is the right one."""
+        return self.disagree and self.ellipse_sigma_rad > self.direction_sigma_rad
 
 
 def axis_sigma_px(residual_px: float, inliers: int, default_px: float, floor_px: float) -> float:
@@ -370,9 +379,10 @@ def fuse_gaze(center_cam: FloatArray, normal_cam: FloatArray, a_px: float, ball:
     combined = math.sqrt(sigma_n**2 + var_dir)
     angle = math.radians(angle_between_deg(normal_cam, direction))
     if angle > p.gate_sigmas * combined + math.radians(p.gate_floor_deg):
-        return Gaze(normal_cam, sigma_n, False, True, sigma_n)
+        return Gaze(normal_cam, sigma_n, False, True, sigma_n, math.sqrt(var_dir))
     fused = fuse_directions(normal_cam, sigma_n**2, direction, var_dir)
-    return Gaze(fused, math.sqrt(sigma_n**2 * var_dir / (sigma_n**2 + var_dir)), True, False, sigma_n)
+    return Gaze(fused, math.sqrt(sigma_n**2 * var_dir / (sigma_n**2 + var_dir)), True, False, sigma_n,
+                math.sqrt(var_dir))
 
 
 def coin_flip(choice: Choice, gaze: Gaze, other: CirclePose, a_px: float, ball: Eyeball | None,

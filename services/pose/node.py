@@ -9,12 +9,13 @@ ellipse's normal with the direction from the tracked eyeball centre (best near f
 ellipse hardly tells its tilt); the filter runs in that world frame, so a moving camera adds no lag.
 
 Counters: ``received.<topic>``, ``published.eye``, ``tracked``,
-``untracked.<reason>`` (``not_found``, ``no_calibration``, ``low_confidence``, ``ambiguous``) and
+``untracked.<reason>`` (``not_found``, ``no_calibration``, ``low_confidence``, ``ambiguous``, ``gaze_disagree``) and
 ``rejected.<reason>`` for bad input
 (``bad_ellipse``, ``outside_image``, ``too_small``, ``too_oblique``, ``degenerate``, ``bad_sclera``,
 ``bad_calibration``, ``bad_arm_state``, ``wrong_type``, ``unknown_topic``); ``gaze.fused`` / ``gaze.disagree``
 count frames whose normal took the eyeball centre in, or where the two disagreed (the normal alone is used and
-the confidence halved), ``world_changed`` restarts of the history when the camera's pose came or went.
+the confidence halved; untracked where the normal is the less sure, see ``PoseConfig.untrack_unresolved``),
+``world_changed`` restarts of the history when the camera's pose came or went.
 """
 
 from __future__ import annotations
@@ -217,6 +218,8 @@ class PoseNode:
             implied_eyeball_center(center, normal, cfg.eyeball_radius_mm, cfg.iris_radius_mm)
         if confidence < cfg.min_confidence:  # lost is better than wrong: the arm would follow it
             return self._untracked(msg, msg.iris, sclera, "low_confidence")
+        if cfg.untrack_unresolved and gaze.unresolved:
+            return self._untracked(msg, msg.iris, sclera, "gaze_disagree")
         if coin_flip(choice, gaze, candidates[1 - choice.index], ellipse.a, ball, T, depth, ep, axis,
                      cfg.min_ambiguity_margin, cfg.frontal_deg):
             return self._untracked(msg, msg.iris, sclera, AMBIGUOUS)  # two far-apart gazes, nothing to tell them
