@@ -31,6 +31,7 @@ from schemas import EyePose, IrisFit
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
 from services.common.calibration import calibration_of
+from services.common.errors import BadInput
 from services.common.geometry import angle_between_deg
 from services.common.run import setup_logging
 from services.detect.config import DetectConfig
@@ -64,8 +65,10 @@ class FrameResult:
         return angle_between_deg(np.array(p.normal), np.asarray(self.truth.normal))
 
 
-def run_scene(name: str, frames: int, model: str | None, progress: bool = True) -> list[FrameResult]:
-    """Render ``frames`` frames of scene ``name`` and run detect -> fit -> pose (exact and paper)."""
+def run_scene(name: str, frames: int, model: str | None, progress: bool = True,
+              fit_config: FitConfig | None = None) -> list[FrameResult]:
+    """Render ``frames`` frames of scene ``name`` and run detect -> fit (``fit_config``, default its defaults) ->
+    pose (exact and paper)."""
     scene = get_scene(name)
     cam = scene.camera
     cal = calibration_of(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
@@ -73,7 +76,7 @@ def run_scene(name: str, frames: int, model: str | None, progress: bool = True) 
     det_cfg = DetectConfig(model=model or "")
     graph = InprocGraph([
         Stage("detect", DetectNode(det_cfg, open_detector(det_cfg)), frozenset({"image", "camera_info"})),
-        Stage("fit", FitNode(FitConfig()), frozenset({"regions"})),
+        Stage("fit", FitNode(fit_config or FitConfig()), frozenset({"regions"})),
         Stage("pose", PoseNode(PoseConfig(method="exact")), frozenset({"iris", "camera_info"})),
         Stage("pose_paper", PoseNode(PoseConfig(method="paper")), frozenset({"iris", "camera_info"})),
     ])
@@ -186,22 +189,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--split", choices=["val", "train", "all"], default="val", help="with --real: which split")
     p.add_argument("--sheet", type=Path, default=None, help="with --real: overlay sheet PNG (default FILE.sheet.png)")
     p.add_argument("--fit-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="with --real: a fit setting (as the fit stage's --set), e.g. min_confidence=0")
+                   help="a fit setting (as the fit stage's --set), e.g. min_confidence=0")
     p.add_argument("--photo-focal-scale", type=float, default=1.5, help="with --real: photos' f in image widths")
     args = p.parse_args(argv)
     setup_logging("eval")
     if args.real:
         return main_real(args)
+    try:
+        fit_cfg = _fit_config(args.fit_set)
+    except BadInput as exc:
+        print(f"irisnav eval: {exc}", file=sys.stderr)
+        return 2
     figures: dict[str, Any] = {"tracking": {}, "orientation": {}}
     for name in args.scenes:
-        figures["tracking"][name] = tracking_figures(run_scene(name, args.frames, args.model))
+        figures["tracking"][name] = tracking_figures(run_scene(name, args.frames, args.model, fit_config=fit_cfg))
     rows = [[n, f["frames"], f["lost"], f["mean_px"], f["std_px"], f["max_px"], f["gaze_mean_deg"], f["flips"]]
             for n, f in figures["tracking"].items()]
     print(table("iris centre tracking (lost = untracked or > 30 px; error over frames not lost) and exact gaze "
                 f"error (flips: > {FLIP_DEG:g} deg, excluded from the mean)",
                 ["scene", "frames", "lost", "mean px", "std px", "max px", "gaze deg", "flips"], rows))
     if args.orientation_scene:
-        res = run_scene(args.orientation_scene, args.frames, args.model)
+        res = run_scene(args.orientation_scene, args.frames, args.model, fit_config=fit_cfg)
         orient = orientation_figures(res)
         figures["orientation"] = {args.orientation_scene: orient}
         figures["tracking"][args.orientation_scene] = tracking_figures(res)
@@ -223,16 +231,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def main_real(args: argparse.Namespace) -> int:
-    from irisnav.evalreal import HEADERS, evaluate_real, rows_of
-    from services.common.errors import BadInput
+def _fit_config(overrides: list[str]) -> FitConfig:
+    """The fit's defaults with ``--fit-set KEY=VALUE`` overrides; BadInput naming a bad key or value."""
     from services.common.settings import load_settings
     from services.common.stage import parse_overrides
+
+    return load_settings(FitConfig, None, parse_overrides(overrides), section="fit")
+
+
+def main_real(args: argparse.Namespace) -> int:
+    from irisnav.evalreal import HEADERS, evaluate_real, rows_of
 
     splits = ["train", "val"] if args.split == "all" else [args.split]
     figs: dict[str, Any] = {}
     try:
-        fit_cfg = load_settings(FitConfig, None, parse_overrides(args.fit_set), section="fit")
+        fit_cfg = _fit_config(args.fit_set)
         for path in args.real:
             sheet = args.sheet if args.sheet and len(args.real) == 1 else path.with_suffix(".sheet.png")
             f = evaluate_real(path, args.model, splits, args.photo_focal_scale, sheet, fit_config=fit_cfg)

@@ -15,7 +15,13 @@ from irisnav.realdata import is_found, load_annotations, read_image
 from schemas import Box, Crop, Header, IrisFit, Regions
 from services.common.geometry import Ellipse
 from services.fit.config import FitConfig
-from services.fit.core import box_agreement, fit_iris, limbus_search
+from services.fit.core import (
+    box_agreement,
+    ellipse_points,
+    fit_iris,
+    limbus_search,
+    straight_edges,
+)
 from services.fit.node import FitNode
 
 REAL = Path(__file__).parent / "data" / "real"
@@ -129,3 +135,32 @@ def test_a_video_track_starts_from_the_last_fit_only_while_it_is_recent() -> Non
     (_, second), = node.handle("regions", _regions(img, box, 1, int(33e6)), 0)
     assert isinstance(second, IrisFit) and second.found and second.iris is not None and first.iris is not None
     assert abs(second.iris.cx - first.iris.cx) < 0.05
+
+
+def test_edges_on_a_straight_run_are_told_from_the_limbus() -> None:
+    """An instrument's edge across the limbus (a chord where the ellipse's arc should be) is straight; the
+    limbus, a noisy one included, bends as the ellipse does; on a small iris the arc's sagitta is within the edges'
+    noise and nothing is called straight."""
+    rng = np.random.default_rng(3)
+    e = Ellipse(300.0, 200.0, 100.0, 80.0, 20.0)
+    t = np.arange(CFG.rays, dtype=np.float64) * (2.0 * math.pi / CFG.rays)
+    arc = ellipse_points(e, t) + rng.normal(0.0, 0.3, (CFG.rays, 2))
+    rays = np.arange(CFG.rays)
+    assert not straight_edges(arc, rays, e, CFG).any()
+    # rays 10-35: an instrument's straight edge, the chord between those rays' limbus points, 0.3 px noise
+    chord = np.linspace(0.0, 1.0, 26)[:, None]
+    p0, p1 = ellipse_points(e, t[[10, 35]])
+    edges = arc.copy()
+    edges[10:36] = p0 + chord * (p1 - p0) + rng.normal(0.0, 0.3, (26, 2))
+    straight = straight_edges(edges, rays, e, CFG)
+    assert straight[12:34].all() and not straight[:8].any() and not straight[38:].any()
+    # some rays found no edge: the run still counts
+    keep = np.ones(CFG.rays, dtype=bool)
+    keep[[15, 20, 27]] = False
+    assert straight_edges(edges[keep], rays[keep], e, CFG)[12:31].all()
+    # a 20 px iris: the arc's sagitta over such a run is about a pixel, the edges' noise: nothing is told
+    small = Ellipse(50.0, 50.0, 20.0, 18.0, 0.0)
+    pts = ellipse_points(small, t)
+    q0, q1 = ellipse_points(small, t[[10, 35]])
+    pts[10:36] = q0 + chord * (q1 - q0)
+    assert not straight_edges(pts, rays, small, CFG).any()

@@ -40,18 +40,22 @@ def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
     assert val["images"] == 26
     assert val["found_rate"] >= FLOORS["surgery"]["found_rate"], val
     assert val["precision"] >= FLOORS["surgery"]["precision"], val
+    assert val["centre_err_px"]["median"] <= FLOORS["surgery"]["centre_err_median_px"], val
     jitter = surgery["surgery-cataract/sequence"]["jitter_px"]
     assert jitter["median"] is not None and jitter["median"] <= FLOORS["surgery"]["jitter_median_px"], jitter
 
 
 #: measured (this model, these settings): photos val found 0.688, precision 0.846, centre error median 1.44 px;
-#: surgery val found 1.000, precision 1.000, sequence jitter median 0.52 px (0.45-0.6 over RANSAC seeds). Before
-#: the fit's pupil checks and video track: photos 0.625 / 0.667 / 1.32 px, surgery 0.923 / 0.960 / 13.2 px. The
-#: floors allow one image's flip (machine-to-machine float differences). The issue's targets met: surgery found
-#: and precision; not yet: photos found 0.90 and precision 0.98 (the detector boxes a dark iris's pupil on "james":
-#: the fit loses most of those now rather than track them, but cannot find the limbus outside a crop cut to the
-#: pupil), surgery jitter 0.5 px (just above).
+#: surgery val found 0.962, precision 1.000, centre error median 4.1 px, sequence jitter median 0.52 px. Before
+#: the fit left out straight edges (the knife's, the drape's): surgery found 1.000 but 21.4 px off (the knife's
+#: edge taken for the limbus' right arc), jitter 0.50-0.52 px; the frame lost now is a moving eye's whose fit
+#: disagrees with the tracked eyeball centre (the pose publishes it untracked). Before the fit's pupil checks and
+#: video track: photos 0.625 / 0.667 / 1.32 px, surgery 0.923 / 0.960 / 13.2 px. The floors allow one image's flip
+#: (machine-to-machine float differences). The issue's targets met: surgery found and precision; not yet: surgery
+#: jitter 0.5 px (0.52), photos found 0.90 and precision 0.98 (the detector boxes a dark iris's pupil
+#: on "james": the fit loses most of those now rather than track them, but cannot find the limbus outside a crop
+#: cut to the pupil).
 FLOORS: dict[str, dict[str, float]] = {
     "photos": {"found_rate": 0.62, "precision": 0.76, "centre_err_median_px": 1.6},
-    "surgery": {"found_rate": 0.96, "precision": 0.96, "jitter_median_px": 0.7},
+    "surgery": {"found_rate": 0.92, "precision": 0.96, "centre_err_median_px": 7.0, "jitter_median_px": 0.65},
 }

@@ -59,6 +59,16 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     microscope's light are seldom white, so colour only prefers edges, it does not remove them"""
     whiteness_range: tuple[float, float] = (0.7, 0.9)
     """whiteness (min/max colour channel, balanced on the sclera) mapped to weights 0..1"""
+    straight_ratio: float = 0.15
+    """edges on a straight run (an instrument's or a drape's edge, a glasses' rim) are left out: a run of rays
+    spanning straight_span_frac of the radius whose edges lie closer than this fraction of the ellipse's own sagitta
+    to a line (0 = off; see ``core.straight_edges``). A knife's edge with 0.3 px of noise: about 0.1. 0.3 also took
+    curved lid margins out, and with them the only edges that held the fit on the renderer's NIR eye corner (23 more
+    gaze flips of 300 on nir384); on the real surgery training frames 0.15 and 0.3 took the knife's edge out alike"""
+    straight_span_frac: float = 0.9
+    straight_min_px: float = 1.5
+    """... the ellipse's own RMS sagitta over such a run must be at least this (px), or noise could pass for
+    straightness"""
     ransac_iterations: int = 256
     """hypotheses of the first search's RANSAC (64 left one real fit in ten to the luck of the draw: on the real
     training split over 8 seeds 256 gave 827 right / 57 wrong fits against 801 / 68, and no slower)"""
@@ -182,7 +192,9 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value}")
-        non_negative = {"box_margin": self.box_margin, "blur_sigma_px": self.blur_sigma_px,
+        non_negative = {"box_margin": self.box_margin,
+                        "straight_ratio": self.straight_ratio, "straight_min_px": self.straight_min_px,
+                        "blur_sigma_px": self.blur_sigma_px,
                         "min_contrast": self.min_contrast, "inlier_threshold_frac": self.inlier_threshold_frac}
         for name, value in non_negative.items():
             if not (math.isfinite(value) and value >= 0):
@@ -199,6 +211,8 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             ("search_shrink", 0.0 < self.search_shrink <= 1.0, "must be in (0, 1]"),
             ("whiteness_range", 0.0 <= self.whiteness_range[0] < self.whiteness_range[1] <= 1.0,
              "must be (low, high) with 0 <= low < high <= 1"),
+            ("straight_span_frac", math.isfinite(self.straight_span_frac) and 0.0 < self.straight_span_frac <= 2.0,
+             "must be in (0, 2] (a chord of the ellipse, in mean semi-axes)"),
             ("min_inliers", self.min_inliers <= self.rays, f"must be <= rays ({self.rays})"),
             ("min_inlier_fraction", 0.0 <= self.min_inlier_fraction <= 1.0, "must be in [0, 1]"),
             ("eye_gate_support", 0.0 <= self.eye_gate_support <= 1.0, "must be in [0, 1]"),

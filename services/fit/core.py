@@ -628,10 +628,13 @@ def _refine(patch: _Patch, start: Ellipse, radius: float, threshold: float, prio
     # a tracked start refits until it settles (the eye may have moved by most of the first window)
     for it in range(cfg.refine_iterations + (2 if tracked else 0)):
         half = max(cfg.search_min_px, frac * radius * cfg.search_shrink**it)
-        pts, wts = _edge_points(patch, e, half, cfg)
+        pts, wts, rays = _edge_points(patch, e, half, cfg)
         if prior.lid_band is not None:
             inside = (pts[:, 1] >= prior.lid_band[0]) & (pts[:, 1] <= prior.lid_band[1])
-            pts, wts = pts[inside], wts[inside]
+            pts, wts, rays = pts[inside], wts[inside], rays[inside]
+        if cfg.straight_ratio > 0:
+            curved = ~straight_edges(pts, rays, e, cfg)
+            pts, wts = pts[curved], wts[curved]
         if len(pts) < cfg.min_inliers:
             return None, "too_few_edges"
         if tracked:
@@ -687,9 +690,10 @@ def _interior_contrast(patch: _Patch, e: Ellipse, edges: FloatArray) -> float:
     return float(np.median((outside[ok] - inside[ok]) / np.maximum(outside[ok], 32.0)))
 
 
-def _edge_points(patch: _Patch, e: Ellipse, half: float, cfg: FitConfig) -> tuple[FloatArray, FloatArray]:
+def _edge_points(patch: _Patch, e: Ellipse, half: float,
+                 cfg: FitConfig) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
     """Sub-pixel dark->bright (inside->outside) edge points along ``cfg.rays`` normals of ``e``
-    (crop pixels, at most one per ray) and their whiteness weights.
+    (crop pixels, at most one per ray), their whiteness weights and their rays' indices (in order).
 
     On each profile the strongest rising gradient within ``half`` px of ``e`` is taken and located
     to a fraction of a sample by a parabola through the gradient's peak; it is kept if the rise
@@ -727,7 +731,59 @@ def _edge_points(patch: _Patch, e: Ellipse, half: float, cfg: FitConfig) -> tupl
     pos = (k - n_half + delta) * step
     ex, ey = px[ok] + nx[ok] * pos[ok], py[ok] + ny[ok] * pos[ok]
     wts = np.ones(len(ex)) if patch.bgr is None else _outer_whiteness(patch.bgr, ex, ey, nx[ok], ny[ok], cfg)
-    return np.column_stack((ex + patch.x0, ey + patch.y0)), wts
+    return np.column_stack((ex + patch.x0, ey + patch.y0)), wts, np.flatnonzero(ok)
+
+
+def ellipse_points(e: Ellipse, t: FloatArray) -> FloatArray:
+    """The points of ``e`` at parametric angles ``t`` (rad), as rows (x, y)."""
+    th = math.radians(e.angle_deg)
+    c, s = math.cos(th), math.sin(th)
+    ct, st = np.cos(t), np.sin(t)
+    return np.column_stack((e.cx + c * e.a * ct - s * e.b * st, e.cy + s * e.a * ct + c * e.b * st))
+
+
+def _line_rms(p: FloatArray, have: NDArray[np.bool_]) -> FloatArray:
+    """RMS distance of each window's points (``p``: windows x samples x 2, ``have`` the samples present) from
+    their own best line (the smaller eigenvalue of their covariance)."""
+    n = have.sum(axis=1)
+    w = have.astype(np.float64)
+    m = (p * w[..., None]).sum(axis=1) / np.maximum(n, 1)[:, None]
+    d = (p - m[:, None, :]) * w[..., None]
+    sxx, syy, sxy = (d[..., 0] ** 2).sum(axis=1), (d[..., 1] ** 2).sum(axis=1), (d[..., 0] * d[..., 1]).sum(axis=1)
+    small = 0.5 * (sxx + syy) - np.sqrt(0.25 * (sxx - syy) ** 2 + sxy**2)
+    return np.asarray(np.sqrt(np.maximum(small, 0.0) / np.maximum(n, 1)), dtype=np.float64)
+
+
+def straight_edges(pts: FloatArray, rays: NDArray[np.intp], e: Ellipse, cfg: FitConfig) -> NDArray[np.bool_]:
+    """Which edge points (``rays``: the index of each one's ray of ``cfg.rays`` around ``e``) lie on a straight
+    run: an instrument's or a drape's edge, a glasses' rim, a lid margin across the iris, never the limbus.
+
+    Windows of consecutive rays whose ellipse points span a chord of ``straight_span_frac`` of ``e``'s mean
+    semi-axis, with at least three quarters of their rays' edges found, are compared with a straight line: where the
+    edges' RMS distance from their own best line is under ``straight_ratio`` of the ellipse's own over the same rays
+    (its sagitta; at least ``straight_min_px``, so that edge noise cannot pass for straightness), the window's
+    edges are straight. A limbus arc bends as the ellipse does; a straight edge that the ellipse was bent to meet
+    does not."""
+    out = np.zeros(len(pts), dtype=bool)
+    n_rays = cfg.rays
+    span = int(math.ceil(2.0 * math.asin(min(1.0, 0.5 * cfg.straight_span_frac)) / (2.0 * math.pi / n_rays)))
+    if span < 4 or len(pts) < 0.75 * (span + 1):
+        return out
+    index = np.full(n_rays, -1)
+    index[rays] = np.arange(len(pts))
+    ks = (np.arange(n_rays)[:, None] + np.arange(span + 1)[None, :]) % n_rays  # windows x samples
+    have = index[ks] >= 0
+    full = have.sum(axis=1) >= 0.75 * (span + 1)
+    if not full.any():
+        return out
+    ks, have = ks[full], have[full]
+    own = ellipse_points(e, ks.reshape(-1) * (2.0 * math.pi / n_rays)).reshape(len(ks), span + 1, 2)
+    got = pts[np.where(have, index[ks], 0)]
+    sagitta = _line_rms(own, have)
+    straight = (sagitta >= cfg.straight_min_px) & (_line_rms(got, have) < cfg.straight_ratio * sagitta)
+    for k, h in zip(ks[straight], have[straight], strict=True):
+        out[index[k[h]]] = True
+    return out
 
 
 def _outer_whiteness(bgr: Image, ex: FloatArray, ey: FloatArray, nx: FloatArray, ny: FloatArray,
