@@ -765,6 +765,11 @@ def straight_edges(pts: FloatArray, rays: NDArray[np.intp], e: Ellipse, cfg: Fit
     edges are straight. A limbus arc bends as the ellipse does; a straight edge that the ellipse was bent to meet
     does not."""
     out = np.zeros(len(pts), dtype=bool)
+    # the most any window's sagitta can be: where the ellipse bends most (radius of curvature b^2 / a), an arc's
+    # points lie 0.3 x its sagitta c^2 / 8R from their line (RMS); below straight_min_px nothing can be told
+    chord = cfg.straight_span_frac * 0.5 * (e.a + e.b)
+    if 0.3 * chord * chord * e.a / (8.0 * max(e.b * e.b, 1e-9)) < cfg.straight_min_px:
+        return out
     n_rays = cfg.rays
     span = int(math.ceil(2.0 * math.asin(min(1.0, 0.5 * cfg.straight_span_frac)) / (2.0 * math.pi / n_rays)))
     if span < 4 or len(pts) < 0.75 * (span + 1):
