@@ -756,7 +756,7 @@ def _line_rms(p: FloatArray, have: NDArray[np.bool_]) -> FloatArray:
 
 def straight_edges(pts: FloatArray, rays: NDArray[np.intp], e: Ellipse, cfg: FitConfig) -> NDArray[np.bool_]:
     """Which edge points (``rays``: the index of each one's ray of ``cfg.rays`` around ``e``) lie on a straight
-    run: an instrument's or a drape's edge, a glasses' rim, a lid margin across the iris, never the limbus.
+    run: an instrument's or a drape's edge, a glasses' rim, a lid margin as straight as those; never the limbus.
 
     Windows of consecutive rays whose ellipse points span a chord of ``straight_span_frac`` of ``e``'s mean
     semi-axis, with at least three quarters of their rays' edges found, are compared with a straight line: where the
