@@ -4,8 +4,9 @@ Photos are tracked one at a time as a 3-frame clip (fresh stages per photo, foca
 ``--photo-focal-scale`` x width), scored on the last frame; a video sequence is tracked in order through
 one set of stages (focal length ``focal_scale`` x width from the file) and scored on its annotated frames.
 Only ``checked`` entries count. "Tracked" is the iris: the eye pose is tracked, or untracked only because its
-gaze is ambiguous (``untracked_reason`` "ambiguous": the limbus is found, but nothing in a static view tells its
-two gazes apart; counted apart, the arm never gets such a pose). Per split: found rate (tracked, centre within 0.25
+gaze is in doubt (``untracked_reason`` "ambiguous": the limbus is found, but nothing in a static view tells its
+two gazes apart; or "gaze_disagree": the tracked eyeball centre contradicts the normal; counted apart, the arm never
+gets such a pose). Per split: found rate (tracked, centre within 0.25
 of the annotated mean radius, mean radius within 15 %), precision (found / tracked), centre error median and p95
 and IoU median over tracked frames, frame-to-frame jitter of the tracked centre on video, and how the confidence of the
 fits separates right from wrong ones, and how many tracked poses are sure enough for the arm to follow
@@ -47,7 +48,7 @@ from services.detect.node import DetectNode, open_detector
 from services.fit.config import FitConfig
 from services.fit.node import FitNode
 from services.pose.config import PoseConfig
-from services.pose.node import AMBIGUOUS, PoseNode
+from services.pose.node import GAZE_ONLY, PoseNode
 
 PHOTO_CLIP = 3
 ARM = ArmConfig()  # the arm's confidence thresholds, as it runs by default
@@ -56,10 +57,10 @@ ARM = ArmConfig()  # the arm's confidence thresholds, as it runs by default
 @dataclass
 class Scored:
     entry: Entry
-    tracked: bool  # the iris: the pose is tracked, or only its gaze is ambiguous (see gaze_ambiguous)
+    tracked: bool  # the iris: the pose is tracked, or only its gaze is in doubt (see gaze_in_doubt)
     estimate: Ellipse | None  # the fit carried by the eye pose (tracked or not)
     confidence: float
-    gaze_ambiguous: bool = False  # the pose is untracked.ambiguous: its iris found, its two gazes not told apart
+    gaze_in_doubt: bool = False  # untracked for its gaze alone (ambiguous, gaze_disagree): its iris found
 
     @property
     def found(self) -> bool:
@@ -117,9 +118,9 @@ def score_eye(entry: Entry, eye: EyePose | None) -> Scored:
         est = Ellipse(e.cx, e.cy, e.a, e.b, e.angle_deg)
     # this evaluation scores the limbus: an iris whose gaze alone is a coin flip counts as tracked (the arm never
     # gets such a pose)
-    ambiguous = eye is not None and eye.untracked_reason == AMBIGUOUS
-    return Scored(entry, bool(eye is not None and (eye.tracked or ambiguous)), est,
-                  0.0 if eye is None else float(eye.confidence), ambiguous)
+    doubt = eye is not None and eye.untracked_reason in GAZE_ONLY
+    return Scored(entry, bool(eye is not None and (eye.tracked or doubt)), est,
+                  0.0 if eye is None else float(eye.confidence), doubt)
 
 
 def score_photos(ann: AnnotationSet, entries: list[Entry], tracker: Tracker, focal_scale: float,
@@ -151,7 +152,7 @@ def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker:
                 bar.update()
 
     for idx, eye in enumerate(tracker.run(frames(), spec.focal_scale, spec.fps)):
-        if eye is not None and (eye.tracked or eye.untracked_reason == AMBIGUOUS) and eye.iris is not None:
+        if eye is not None and (eye.tracked or eye.untracked_reason in GAZE_ONLY) and eye.iris is not None:
             if prev is not None and prev.iris is not None:
                 moves.append(math.hypot(eye.iris.cx - prev.iris.cx, eye.iris.cy - prev.iris.cy))
             prev = eye
@@ -171,19 +172,19 @@ def figures(scored: Sequence[Scored], moves: Sequence[float] | None = None) -> d
     ious = [ellipse_iou(s.estimate, s.entry.limbus) for s in tracked if s.estimate and s.entry.limbus]
     right_c = [s.confidence for s in scored if s.estimate is not None and s.right]
     wrong_c = [s.confidence for s in scored if s.estimate is not None and not s.right]
-    posed = [s for s in tracked if not s.gaze_ambiguous]  # the arm never gets an ambiguous pose
+    posed = [s for s in tracked if not s.gaze_in_doubt]  # the arm never gets an untracked pose
 
     def r(v: float | None, n: int = 3) -> float | None:
         return None if v is None else round(v, n)
 
     per_image = [{"image": Path(s.entry.image).name, "frame": s.entry.frame, "tracked": s.tracked, "found": s.found,
-                  "right": s.right, "gaze_ambiguous": s.gaze_ambiguous, "confidence": round(s.confidence, 4),
+                  "right": s.right, "gaze_in_doubt": s.gaze_in_doubt, "confidence": round(s.confidence, 4),
                   "centre_err_px": None if s.centre_error_px() is None else round(s.centre_error_px() or 0.0, 2)}
                  for s in scored]
     return {
         "per_image": per_image,
         "images": len(scored), "with_limbus": len(with_limbus), "tracked": len(tracked), "found": len(found),
-        "gaze_ambiguous": sum(1 for s in tracked if s.gaze_ambiguous),
+        "gaze_in_doubt": sum(1 for s in tracked if s.gaze_in_doubt),
         "arm_follows": sum(1 for s in posed if s.confidence >= ARM.min_confidence),
         "arm_acquires": sum(1 for s in posed if s.confidence >= ARM.acquire_min_confidence),
         "found_rate": r(len(found) / len(with_limbus)) if with_limbus else None,
@@ -284,12 +285,12 @@ def rows_of(figs: dict[str, Any]) -> list[list[Any]]:
             continue
         c = f["confidence"]
         jit = f["jitter_px"]["median"] if f.get("jitter_px") else "-"
-        rows.append([name, f["images"], f["tracked"], f["gaze_ambiguous"], f["found"], f["found_rate"], f["precision"],
+        rows.append([name, f["images"], f["tracked"], f["gaze_in_doubt"], f["found"], f["found_rate"], f["precision"],
                      f["centre_err_px"]["median"], f["centre_err_px"]["p95"], f["iou_median"], jit,
                      f"{c['right']['min']}/{c['wrong']['max']}", f"{f['arm_follows']}/{f['arm_acquires']}"])
     return rows
 
 
-HEADERS = ["set/split", "images", "tracked", "of them gaze ambiguous", "found", "found rate", "precision",
+HEADERS = ["set/split", "images", "tracked", "of them gaze in doubt", "found", "found rate", "precision",
            "err med px", "err p95 px", "IoU med", "jitter px", "conf right min/wrong max",
            f"arm follows/acquires (conf >= {ARM.min_confidence}/{ARM.acquire_min_confidence})"]

@@ -317,3 +317,29 @@ def test_config_validation_names_the_field() -> None:
         msgspec.convert({"iris_radius": 6.0}, PoseConfig)
     assert msgspec.convert({"method": "paper", "iris_radius_mm": 6.0}, PoseConfig).iris_radius_mm == 6.0
     PoseConfig().validate()
+
+
+def test_a_tracked_centre_that_keeps_disagreeing_at_frontal_views_is_forgotten() -> None:
+    """A head that moved while the eye looks at the camera: the tracked eyeball centre (learnt from oblique
+    views, where it can learn) contradicts every frontal normal, and frontal views cannot teach it anew. A lid's
+    mis-fit disagrees for a frame or two; this keeps on, so after disagree_forget_s the centre is forgotten and the
+    normal alone is reported (not lost for good)."""
+    node = PoseNode(PoseConfig())
+    node.handle("camera_info", calibration(), now_ns=0)
+    seq = 0
+    for yaw in np.linspace(25.0, 1.0, 40):  # from an oblique view to frontal: the centre is learnt
+        learnt = one_eye(node, fit_for(seq, EYEBALL, gaze(float(yaw), 0.5)))
+        seq += 1
+    assert learnt.tracked and node.counters["gaze.fused"] > 0
+    moved = EYEBALL + np.array([3.0, 0.0, 0.0])
+    poses = []
+    for _ in range(60):
+        poses.append(one_eye(node, fit_for(seq, moved, gaze(1.0, 0.5))))
+        seq += 1
+    lost = next(i for i, p in enumerate(poses) if p.tracked)
+    period_s = FRAME_NS * 1e-9
+    assert all(p.untracked_reason == "gaze_disagree" for p in poses[:lost])
+    assert PoseConfig().disagree_forget_s <= lost * period_s <= PoseConfig().disagree_forget_s + 2 * period_s
+    assert all(p.tracked for p in poses[lost:]) and node.counters["gaze.centre_forgotten"] == 1
+    last = poses[-1]
+    assert last.normal is not None and angle_between_deg(np.array(last.normal), gaze(1.0, 0.5)) < 3.0

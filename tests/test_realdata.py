@@ -166,21 +166,24 @@ def test_eval_figures_count_found_precision_errors_and_jitter() -> None:
     assert (f["arm_follows"], f["arm_acquires"]) == (2, 2)
 
 
-def test_eval_real_scores_the_iris_of_a_pose_whose_gaze_alone_is_ambiguous() -> None:
-    """eval --real scores the limbus: an iris found but whose two gazes nothing tells apart (untracked.ambiguous,
-    which the arm never gets) counts as tracked and is counted apart; a pose lost for another reason does not."""
+def test_eval_real_scores_the_iris_of_a_pose_whose_gaze_alone_is_in_doubt() -> None:
+    """eval --real scores the limbus: an iris found but whose two gazes nothing tells apart (untracked.ambiguous),
+    or whose gaze the tracked eyeball centre contradicts (untracked.gaze_disagree), neither of which the arm gets,
+    counts as tracked and is counted apart; a pose lost for another reason does not."""
     limbus = Ellipse(100.0, 80.0, 30.0, 28.0, 10.0)
     entry = Entry(image="a.png", limbus=limbus, checked=True)
     iris = EllipseMsg(cx=101.0, cy=80.0, a=30.0, b=28.0, angle_deg=10.0)
     header = Header(seq=0, stamp_ns=1, frame_id="cam0")
     ambiguous = EyePose(header=header, tracked=False, iris=iris, untracked_reason="ambiguous", confidence=0.9)
     lost = EyePose(header=header, tracked=False, iris=iris, untracked_reason="low_confidence")
-    a, b = score_eye(entry, ambiguous), score_eye(entry, lost)
-    assert a.tracked and a.gaze_ambiguous and a.found
-    assert not b.tracked and not b.gaze_ambiguous and not b.found and b.right
-    f = figures([a, b])
-    assert (f["tracked"], f["gaze_ambiguous"], f["found"]) == (1, 1, 1)
-    assert f["arm_follows"] == 0  # nor is an ambiguous pose sent to the arm, however sure its fit
+    disagree = EyePose(header=header, tracked=False, iris=iris, untracked_reason="gaze_disagree", confidence=0.9)
+    a, b, c = score_eye(entry, ambiguous), score_eye(entry, lost), score_eye(entry, disagree)
+    assert a.tracked and a.gaze_in_doubt and a.found
+    assert not b.tracked and not b.gaze_in_doubt and not b.found and b.right
+    assert c.tracked and c.gaze_in_doubt and c.found  # the tracked eyeball centre contradicts its gaze, not its iris
+    f = figures([a, b, c])
+    assert (f["tracked"], f["gaze_in_doubt"], f["found"]) == (2, 2, 2)
+    assert f["arm_follows"] == 0  # nor is such a pose sent to the arm, however sure its fit
     with pytest.raises(ValueError, match="untracked_reason"):
         EyePose(header=header, tracked=True, center_mm=(0.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0),
                 untracked_reason="ambiguous").validate()

@@ -38,7 +38,9 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       ``eyeball_update_apart_mm`` apart; not frontal ones, where it decides the pick itself) whose chosen centre
       stayed within ``eyeball_update_step_mm`` (or two of its sigmas) of where its track predicted it (not from a
       lid closing or opening over the limbus); its variance grows by ``eyeball_process_mm2_s`` per second
-      unobserved.
+      unobserved (0.001: 0.25 mm in a minute, a head on a rest; 0.005 let the centre's direction loosen to the
+      frontal normal's error in the closed loop's 50 s fixations, and the fusion then followed a lid's mis-fit
+      5-7 deg; a head that does move is caught by ``disagree_forget_s``).
     - ``gaze_fusion`` / ``ellipse_axis_sigma_px`` / ``iris_center_sigma_mm`` / ``gaze_gate_sigmas`` /
       ``gaze_gate_floor_deg``: the reported normal fuses the ellipse's normal (its expected error follows from how
       well the fit knows the ellipse's axes: from its residual and inlier count, at least
@@ -50,8 +52,14 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     - ``untrack_unresolved``: where the two disagree and the ellipse's normal is the less sure of them (near
       frontal views: the first frame a lid touches the limbus squashes the ellipse by under a pixel and tilts its
       normal by 5-10 deg), the pose is published untracked (``untracked.gaze_disagree``) rather than the normal
-      alone: nothing says which of the two is wrong. After a moved head the tracked centre starts anew from the
-      oblique views that agree with each other (a quarter of a second), then the pose is tracked again.
+      alone: nothing says which of the two is wrong. So too where the normal is the surer but also jumped from the
+      recent poses (their temporal consistency, see ``consistency_mm``, under ``disagree_jump_consistency``): a
+      lid reopening over the limbus cuts the fit to a 25-45 deg tilt for a frame, well seen and wrong. A lid's or
+      an instrument's mis-fits disagree for a frame or two; when they keep disagreeing for ``disagree_forget_s``
+      (a moved head, at a frontal view, where the centre cannot learn anew) the tracked centre is the stale one:
+      it is forgotten (``gaze.centre_forgotten``) and the normal alone is reported until a new centre is learnt.
+      From oblique views the centre starts anew sooner, from the views that agree with each other (a quarter of a
+      second after a 12 mm jump).
     - ``min_confidence``: a pose less sure than this (fit x ambiguity x consistency x gaze agreement) is published
       untracked (``untracked.low_confidence``). Off (0) by default: the fit's own gate is calibrated on real
       images, and the product's other factors fall on real fits that are right (0.1 lost 22 of 25 right
@@ -88,11 +96,13 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     consistency_mm: float = 2.0
     min_confidence: float = 0.0
     untrack_unresolved: bool = True
+    disagree_forget_s: float = 1.0
+    disagree_jump_consistency: float = 0.5
     min_ambiguity_margin: float = 0.5
     camera_pose_max_gap_ms: float = 100.0
     eyeball_update_apart_mm: float = 2.0
     eyeball_update_step_mm: float = 1.0
-    eyeball_process_mm2_s: float = 0.005
+    eyeball_process_mm2_s: float = 0.001
     gaze_fusion: bool = True
     ellipse_axis_sigma_px: float = 0.2
     ellipse_axis_floor_px: float = 0.2
@@ -114,7 +124,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             "filter_d_cutoff_hz", "filter_reset_gap_s", "filter_reset_jump_mm", "filter_reset_jump_deg",
             "consistency_mm", "consistency_deg", "min_minor_px", "camera_pose_max_gap_ms", "ellipse_axis_sigma_px",
             "ellipse_axis_floor_px",
-            "iris_center_sigma_mm", "gaze_gate_sigmas",
+            "iris_center_sigma_mm", "gaze_gate_sigmas", "disagree_forget_s",
         )
         check_numbers(self, positive, lambda v: v > 0, "{name}: {value!r} must be positive")
         check_numbers(self, ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",
@@ -126,6 +136,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         check_number("max_tilt_deg", self.max_tilt_deg, lambda v: 0 < v < 90, "{name}: {value!r} must be in (0, 90)")
         check_numbers(self, ("sclera_sigma_frac", "ambiguity_evidence_clip"), lambda v: v > 0,
                       "{name}: {value!r} must be positive")
+        check_number("disagree_jump_consistency", self.disagree_jump_consistency, lambda v: 0 <= v <= 1,
+                     "{name}: {value!r} must be in [0, 1] (0: only the sigmas decide)")
         check_number("ambiguity_memory", self.ambiguity_memory, lambda v: 0 < v <= 1,
                      "{name}: {value!r} must be in (0, 1]")
         check_number("min_ambiguity_margin", self.min_ambiguity_margin, lambda v: 0 <= v <= 1,

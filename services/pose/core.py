@@ -266,7 +266,7 @@ class EyeballParams:
     centre outlives the ambiguity's own history (a blink, an instrument across the eye) by this long, then
     is forgotten."""
 
-    process_mm2_s: float = 0.005
+    process_mm2_s: float = 0.001
     axis_sigma_px: float = 0.2
     axis_floor_px: float = 0.2
     center_sigma_mm: float = 0.05
@@ -801,8 +801,15 @@ def pose_confidence(
     """
     fit = min(1.0, max(0.0, fit_confidence)) if math.isfinite(fit_confidence) else 0.0
     ambiguity = 0.5 + 0.5 * choice.margin if pick_matters(choice, frontal_deg, ellipse_noise_deg) else 1.0
-    temporal = 1.0
-    if jump_mm is not None and jump_deg is not None:
-        c_deg = math.hypot(consistency_deg, 2.0 * noise_deg)
-        temporal = math.exp(-0.5 * (jump_mm / consistency_mm) ** 2 - 0.5 * (jump_deg / c_deg) ** 2)
+    temporal = temporal_consistency(jump_mm, jump_deg, consistency_mm, consistency_deg, noise_deg)
     return float(min(1.0, max(0.0, fit * ambiguity * temporal)))
+
+
+def temporal_consistency(jump_mm: float | None, jump_deg: float | None, consistency_mm: float,
+                         consistency_deg: float, noise_deg: float = 0.0) -> float:
+    """The temporal factor of :func:`pose_confidence`: ``exp(-(jump_mm / consistency_mm)^2 / 2 - (jump_deg /
+    c_deg)^2 / 2)``, ``c_deg = hypot(consistency_deg, 2 noise_deg)``; 1 without history (``None``)."""
+    if jump_mm is None or jump_deg is None:
+        return 1.0
+    c_deg = math.hypot(consistency_deg, 2.0 * noise_deg)
+    return math.exp(-0.5 * (jump_mm / consistency_mm) ** 2 - 0.5 * (jump_deg / c_deg) ** 2)

@@ -24,7 +24,7 @@ import logging
 import math
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
 import numpy as np
@@ -36,6 +36,7 @@ from services.pose.config import PoseConfig
 from services.pose.core import (
     AmbiguityState,
     CirclePose,
+    Gaze,
     PoseError,
     PoseFilterState,
     axis_sigma_px,
@@ -49,6 +50,7 @@ from services.pose.core import (
     paper_pose,
     pose_confidence,
     predict_pose,
+    temporal_consistency,
     to_camera,
     track_ambiguity,
     undistort_ellipse,
@@ -60,6 +62,9 @@ T = TypeVar("T")
 
 #: the untracked reason of a pose whose iris is found but whose two gazes nothing tells apart (see core.coin_flip)
 AMBIGUOUS = "ambiguous"
+GAZE_DISAGREE = "gaze_disagree"
+GAZE_ONLY = (AMBIGUOUS, GAZE_DISAGREE)
+"""untracked reasons that leave the iris found: only the gaze is in doubt"""
 LOG_EVERY = 100  # a repeated rejection reason is logged at its 1st, 100th, 200th... occurrence
 DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
 OPENCV_D_LENGTHS = (0, 4, 5, 8, 12, 14)
@@ -106,6 +111,7 @@ class PoseNode:
         self._eyeball_params = self.config.eyeball_params()
         self._cameras: deque[tuple[int, FloatArray]] = deque(maxlen=CAMERA_HISTORY)  # (stamp_ns, T_base_cam)
         self._world: str | None = None  # the frame the history is kept in: "base" or "camera"
+        self._disagree_since: float | None = None  # stamp (s) of the first of the unresolved poses in a row
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         self.counters[f"received.{topic}"] += 1
@@ -133,8 +139,7 @@ class PoseNode:
             return
         if self._camera is None or not self._camera.same_as(camera):
             # capture repeats camera_info every N frames: only a new calibration restarts the history
-            self._filter = None
-            self._ambiguity = None
+            self._filter, self._ambiguity, self._disagree_since = None, None, None
         self._camera = camera
 
     def _set_arm_state(self, msg: ArmState) -> None:
@@ -191,7 +196,7 @@ class PoseNode:
         if world != self._world:
             if self._world is not None:
                 self.counters["world_changed"] += 1
-            self._world, self._ambiguity, self._filter = world, None, None
+            self._world, self._ambiguity, self._filter, self._disagree_since = world, None, None, None
         history = self._recent_history(t_s)
         ep = self._eyeball_params
         axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
@@ -200,6 +205,10 @@ class PoseNode:
         ball = self._ambiguity.eyeball if cfg.gaze_fusion else None
         depth = self._ambiguity_params.depth_mm
         gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, axis)
+        if self._stale_centre(gaze, t_s):
+            self._ambiguity = replace(self._ambiguity, eyeball=None)
+            self.counters["gaze.centre_forgotten"] += 1
+            gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, None, T, depth, ep, axis)
         self.counters["gaze.fused"] += gaze.fused
         self.counters["gaze.disagree"] += gaze.disagree
         R = T[:3, :3]
@@ -218,8 +227,12 @@ class PoseNode:
             implied_eyeball_center(center, normal, cfg.eyeball_radius_mm, cfg.iris_radius_mm)
         if confidence < cfg.min_confidence:  # lost is better than wrong: the arm would follow it
             return self._untracked(msg, msg.iris, sclera, "low_confidence")
-        if cfg.untrack_unresolved and gaze.unresolved:
-            return self._untracked(msg, msg.iris, sclera, "gaze_disagree")
+        if cfg.untrack_unresolved and gaze.disagree and (gaze.unresolved or temporal_consistency(
+                jump_mm, jump_deg, cfg.consistency_mm, cfg.consistency_deg,
+                math.degrees(gaze.sigma_rad)) < cfg.disagree_jump_consistency):
+            # the tracked centre contradicts the normal, and the normal is the less sure of the two or jumped from
+            # the recent poses: two signs that the normal is the odd one out (a lid's or an instrument's mis-fit)
+            return self._untracked(msg, msg.iris, sclera, GAZE_DISAGREE)
         if coin_flip(choice, gaze, candidates[1 - choice.index], ellipse.a, ball, T, depth, ep, axis,
                      cfg.min_ambiguity_margin, cfg.frontal_deg):
             return self._untracked(msg, msg.iris, sclera, AMBIGUOUS)  # two far-apart gazes, nothing to tell them
@@ -230,6 +243,19 @@ class PoseNode:
             sclera_center_px=sclera, method=cfg.method, ambiguity=choice.rule,
             gaze_sigma_deg=math.degrees(gaze.sigma_rad),
         )
+
+    def _stale_centre(self, gaze: Gaze, t_s: float) -> bool:
+        """Whether the tracked eyeball centre has disagreed with the normals, each time the surer of the two, for
+        ``disagree_forget_s`` in a row (see ``PoseConfig.untrack_unresolved``): then it is the stale one."""
+        if not gaze.unresolved:
+            self._disagree_since = None
+            return False
+        if self._disagree_since is None or t_s < self._disagree_since:
+            self._disagree_since = t_s
+        if t_s - self._disagree_since < self.config.disagree_forget_s:
+            return False
+        self._disagree_since = None
+        return True
 
     def _sclera(self, msg: IrisFit) -> tuple[float, float] | None:
         s = msg.sclera_center_px
