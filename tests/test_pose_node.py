@@ -343,3 +343,33 @@ def test_a_tracked_centre_that_keeps_disagreeing_at_frontal_views_is_forgotten()
     assert all(p.tracked for p in poses[lost:]) and node.counters["gaze.centre_forgotten"] == 1
     last = poses[-1]
     assert last.normal is not None and angle_between_deg(np.array(last.normal), gaze(1.0, 0.5)) < 3.0
+
+
+def test_a_tracked_centre_that_is_off_within_the_gate_is_found_out_and_forgotten() -> None:
+    """A centre 1.5 mm off (a wrong pick, a small move of the head): at frontal views each normal is known to
+    only some degrees, so every frame agrees with the centre within the fusion's gate, and the fusion follows the
+    centre, 8 deg off, for good. Averaged, the normals are clearly elsewhere: once the oblique views that taught the
+    centre have faded from the average (a few seconds), the centre is forgotten and the normals alone are right
+    again."""
+    def run(cfg: PoseConfig) -> tuple[list[float], PoseNode]:
+        node = PoseNode(cfg)
+        node.handle("camera_info", calibration(), now_ns=0)
+        seq = 0
+        for yaw in np.linspace(25.0, 1.0, 40):  # learnt from an oblique view on
+            one_eye(node, fit_for(seq, EYEBALL, gaze(float(yaw), 0.5)))
+            seq += 1
+        moved = EYEBALL + np.array([1.5, 0.0, 0.0])
+        errors = []
+        for _ in range(180):
+            pose = one_eye(node, fit_for(seq, moved, gaze(1.0, 0.5)))
+            seq += 1
+            assert pose.tracked and pose.normal is not None
+            errors.append(angle_between_deg(np.array(pose.normal), gaze(1.0, 0.5)))
+        return errors, node
+
+    errors, node = run(PoseConfig())
+    assert node.counters["gaze.centre_biased"] == 1 and node.counters["gaze.centre_forgotten"] == 1
+    assert max(errors[:10]) > 5.0  # the fusion followed the centre at first
+    assert max(errors[150:]) < 0.5  # within 5 s it is found out
+    kept, _ = run(PoseConfig(centre_bias_sigmas=1e9))  # the check off: the bias stays
+    assert min(kept[150:]) > 5.0

@@ -60,6 +60,14 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       it is forgotten (``gaze.centre_forgotten``) and the normal alone is reported until a new centre is learnt.
       From oblique views the centre starts anew sooner, from the views that agree with each other (a quarter of a
       second after a 12 mm jump).
+    - ``centre_bias_memory_s`` / ``centre_bias_sigmas``: each frame within the fusion's gate agrees with the
+      centre, but near frontal views that gate is wide (a frontal normal is known to 3-7 deg): a centre that is off
+      (learnt from a wrong pick) would pull every fused gaze towards it for good. So the normals' differences from
+      the centre's direction over the fused frames are averaged (inverse-variance, fading over
+      ``centre_bias_memory_s``); where their mean exceeds ``centre_bias_sigmas`` times what the averaged noise, the
+      centre's own error and ``gaze_gate_floor_deg`` explain, the centre is forgotten (``gaze.centre_biased``,
+      ``gaze.centre_forgotten``). A right centre's differences average out. The oblique views that taught the centre
+      weigh most, so a centre 1.5 mm off is found out once they have faded, about 3 s into frontal views.
     - ``min_confidence``: a pose less sure than this (fit x ambiguity x consistency x gaze agreement) is published
       untracked (``untracked.low_confidence``). Off (0) by default: the fit's own gate is calibrated on real
       images, and the product's other factors fall on real fits that are right (0.1 lost 22 of 25 right
@@ -98,6 +106,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     untrack_unresolved: bool = True
     disagree_forget_s: float = 1.0
     disagree_jump_consistency: float = 0.5
+    centre_bias_memory_s: float = 2.0
+    centre_bias_sigmas: float = 4.0
     min_ambiguity_margin: float = 0.5
     camera_pose_max_gap_ms: float = 100.0
     eyeball_update_apart_mm: float = 2.0
@@ -124,7 +134,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             "filter_d_cutoff_hz", "filter_reset_gap_s", "filter_reset_jump_mm", "filter_reset_jump_deg",
             "consistency_mm", "consistency_deg", "min_minor_px", "camera_pose_max_gap_ms", "ellipse_axis_sigma_px",
             "ellipse_axis_floor_px",
-            "iris_center_sigma_mm", "gaze_gate_sigmas", "disagree_forget_s",
+            "iris_center_sigma_mm", "gaze_gate_sigmas", "disagree_forget_s", "centre_bias_memory_s",
+            "centre_bias_sigmas",
         )
         check_numbers(self, positive, lambda v: v > 0, "{name}: {value!r} must be positive")
         check_numbers(self, ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",

@@ -343,6 +343,8 @@ class Gaze:
     disagree: bool
     ellipse_sigma_rad: float
     direction_sigma_rad: float = math.inf
+    direction: FloatArray | None = None
+    """the unit direction from the tracked eyeball centre to the iris centre (camera frame), when there is one"""
 
     @property
     def unresolved(self) -> bool:
@@ -379,10 +381,47 @@ def fuse_gaze(center_cam: FloatArray, normal_cam: FloatArray, a_px: float, ball:
     combined = math.sqrt(sigma_n**2 + var_dir)
     angle = math.radians(angle_between_deg(normal_cam, direction))
     if angle > p.gate_sigmas * combined + math.radians(p.gate_floor_deg):
-        return Gaze(normal_cam, sigma_n, False, True, sigma_n, math.sqrt(var_dir))
+        return Gaze(normal_cam, sigma_n, False, True, sigma_n, math.sqrt(var_dir), direction)
     fused = fuse_directions(normal_cam, sigma_n**2, direction, var_dir)
     return Gaze(fused, math.sqrt(sigma_n**2 * var_dir / (sigma_n**2 + var_dir)), True, False, sigma_n,
-                math.sqrt(var_dir))
+                math.sqrt(var_dir), direction)
+
+
+@dataclass(frozen=True)
+class Residuals:
+    """The running, inverse-variance weighted mean of the normals' differences from the tracked centre's direction
+    (world frame, small angles): ``sum_w`` of the weights ``1 / sigma_n^2``, ``sum_wr`` of the weighted differences,
+    at ``t_s``, since ``t0_s``."""
+
+    sum_w: float
+    sum_wr: FloatArray
+    t_s: float
+    t0_s: float
+
+
+def update_residuals(state: Residuals | None, normal_w: FloatArray, direction_w: FloatArray, sigma_n: float,
+                     t_s: float, memory_s: float) -> Residuals:
+    """Fold one frame's ``normal - direction`` (both unit, world frame) in, weighted by ``1 / sigma_n^2``; what
+    came before fades with time constant ``memory_s``."""
+    w = 1.0 / max(sigma_n, 1e-6) ** 2
+    r = np.asarray(normal_w, dtype=np.float64) - np.asarray(direction_w, dtype=np.float64)
+    if state is None:
+        return Residuals(w, w * r, t_s, t_s)
+    fade = math.exp(-max(0.0, t_s - state.t_s) / memory_s)
+    return Residuals(fade * state.sum_w + w, fade * state.sum_wr + w * r, t_s, state.t0_s)
+
+
+def centre_biased(state: Residuals, direction_sigma: float, sigmas: float, least_s: float = 0.0,
+                  floor_rad: float = 0.0) -> bool:
+    """Whether the normals, averaged, lie further from the tracked centre's direction than their averaged noise
+    (``1 / sqrt(sum_w)``), the centre's own error (``direction_sigma``, rad) and ``floor_rad`` (what neither says:
+    the camera pose's timing while it moves, the model) explain, by ``sigmas``: a centre
+    that is off (learnt from a wrong pick, a moved head) and that frontal views, each within the fusion's wide gate,
+    would otherwise follow for good. A right centre's differences average out. Not before ``least_s`` of them."""
+    if state.t_s - state.t0_s < least_s:
+        return False
+    mean = state.sum_wr / state.sum_w
+    return float(np.linalg.norm(mean)) > sigmas * math.sqrt(1.0 / state.sum_w + direction_sigma**2 + floor_rad**2)
 
 
 def coin_flip(choice: Choice, gaze: Gaze, other: CirclePose, a_px: float, ball: Eyeball | None,

@@ -39,8 +39,10 @@ from services.pose.core import (
     Gaze,
     PoseError,
     PoseFilterState,
+    Residuals,
     axis_sigma_px,
     camera_pose_at,
+    centre_biased,
     coin_flip,
     exact_pose,
     filter_pose,
@@ -55,6 +57,7 @@ from services.pose.core import (
     track_ambiguity,
     undistort_ellipse,
     undistort_point,
+    update_residuals,
 )
 
 log = logging.getLogger("irisnav.pose")
@@ -112,6 +115,7 @@ class PoseNode:
         self._cameras: deque[tuple[int, FloatArray]] = deque(maxlen=CAMERA_HISTORY)  # (stamp_ns, T_base_cam)
         self._world: str | None = None  # the frame the history is kept in: "base" or "camera"
         self._disagree_since: float | None = None  # stamp (s) of the first of the unresolved poses in a row
+        self._residuals: Residuals | None = None  # the normals against the tracked centre's direction, averaged
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         self.counters[f"received.{topic}"] += 1
@@ -139,7 +143,7 @@ class PoseNode:
             return
         if self._camera is None or not self._camera.same_as(camera):
             # capture repeats camera_info every N frames: only a new calibration restarts the history
-            self._filter, self._ambiguity, self._disagree_since = None, None, None
+            self._filter, self._ambiguity, self._disagree_since, self._residuals = None, None, None, None
         self._camera = camera
 
     def _set_arm_state(self, msg: ArmState) -> None:
@@ -197,6 +201,7 @@ class PoseNode:
             if self._world is not None:
                 self.counters["world_changed"] += 1
             self._world, self._ambiguity, self._filter, self._disagree_since = world, None, None, None
+            self._residuals = None
         history = self._recent_history(t_s)
         ep = self._eyeball_params
         axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
@@ -205,9 +210,10 @@ class PoseNode:
         ball = self._ambiguity.eyeball if cfg.gaze_fusion else None
         depth = self._ambiguity_params.depth_mm
         gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, axis)
-        if self._stale_centre(gaze, t_s):
+        if self._stale_centre(gaze, t_s) or self._biased_centre(gaze, choice.pose.normal, T, t_s):
             self._ambiguity = replace(self._ambiguity, eyeball=None)
             self.counters["gaze.centre_forgotten"] += 1
+            self._residuals, self._disagree_since = None, None
             gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, None, T, depth, ep, axis)
         self.counters["gaze.fused"] += gaze.fused
         self.counters["gaze.disagree"] += gaze.disagree
@@ -255,6 +261,26 @@ class PoseNode:
         if t_s - self._disagree_since < self.config.disagree_forget_s:
             return False
         self._disagree_since = None
+        return True
+
+    def _biased_centre(self, gaze: Gaze, normal: FloatArray, T: FloatArray, t_s: float) -> bool:
+        """Whether the fused frames' normals, averaged over ``centre_bias_memory_s`` (for at least a quarter of
+        it), show the tracked centre is off (see ``core.centre_biased``); counts ``gaze.centre_biased``."""
+        if gaze.direction is None:
+            self._residuals = None
+            return False
+        if not gaze.fused:
+            return False  # a frame outside the gate is an outlier or a moved head: the disagreement rules decide
+        cfg = self.config
+        if self._residuals is not None and t_s < self._residuals.t_s:
+            self._residuals = None
+        R = T[:3, :3]
+        self._residuals = update_residuals(self._residuals, R @ normal, R @ gaze.direction, gaze.ellipse_sigma_rad, t_s,
+                                           cfg.centre_bias_memory_s)
+        if not centre_biased(self._residuals, gaze.direction_sigma_rad, cfg.centre_bias_sigmas,
+                             0.25 * cfg.centre_bias_memory_s, math.radians(cfg.gaze_gate_floor_deg)):
+            return False
+        self.counters["gaze.centre_biased"] += 1
         return True
 
     def _sclera(self, msg: IrisFit) -> tuple[float, float] | None:
