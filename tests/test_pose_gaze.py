@@ -27,11 +27,13 @@ from services.pose.core import (
     Eyeball,
     EyeballParams,
     camera_pose_at,
+    centre_biased,
     coin_flip,
     fuse_gaze,
     mirror_normal,
     normal_sigma,
     update_eyeball,
+    update_residuals,
 )
 from services.pose.node import PoseNode
 
@@ -341,3 +343,15 @@ def test_scattered_outliers_never_replace_the_tracked_centre() -> None:
             assert np.allclose(out.center, 0.0), k
     assert out is not None and out.center[1] == pytest.approx(5.0, abs=0.05) and out.outliers == 0
     assert out.var < 0.01  # the run's samples were folded together, not just the last one kept
+
+
+def test_the_normals_averaged_against_the_centre_start_anew_with_a_new_centre() -> None:
+    n, d, c = np.array([0.0, 0.0, -1.0]), np.array([0.1, 0.0, -1.0]), np.zeros(3)
+    s = update_residuals(None, n, d, 0.02, 0.0, 2.0, c, 1.0)
+    s = update_residuals(s, n, d, 0.02, 0.5, 2.0, c + 0.5, 1.0)  # the centre refined, not replaced
+    assert s.t0_s == 0.0 and s.sum_w == pytest.approx(2500.0 * (1.0 + math.exp(-0.25)))
+    assert centre_biased(s, 0.0, 4.0, 0.5) and not centre_biased(s, 0.0, 4.0, 1.0)  # not before least_s
+    assert not centre_biased(s, 0.1, 4.0)  # the centre's own error explains the difference
+    for fresh in (update_residuals(s, n, n, 0.02, 1.0, 2.0, c + 2.0, 1.0),  # a new centre
+                  update_residuals(s, n, n, 0.02, 0.2, 2.0, c, 1.0)):  # time went back
+        assert fresh.sum_w == pytest.approx(2500.0) and not centre_biased(fresh, 0.0, 4.0)

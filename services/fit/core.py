@@ -786,8 +786,7 @@ def straight_edges(pts: FloatArray, rays: NDArray[np.intp], e: Ellipse, cfg: Fit
     got = pts[np.where(have, index[ks], 0)]
     sagitta = _line_rms(own, have)
     straight = (sagitta >= cfg.straight_min_px) & (_line_rms(got, have) < cfg.straight_ratio * sagitta)
-    for k, h in zip(ks[straight], have[straight], strict=True):
-        out[index[k[h]]] = True
+    out[index[ks[straight]][have[straight]]] = True
     return out
 
 

@@ -391,24 +391,28 @@ def fuse_gaze(center_cam: FloatArray, normal_cam: FloatArray, a_px: float, ball:
 class Residuals:
     """The running, inverse-variance weighted mean of the normals' differences from the tracked centre's direction
     (world frame, small angles): ``sum_w`` of the weights ``1 / sigma_n^2``, ``sum_wr`` of the weighted differences,
-    at ``t_s``, since ``t0_s``."""
+    at ``t_s``, since ``t0_s``, against the tracked centre last at ``centre`` (world frame, mm)."""
 
     sum_w: float
     sum_wr: FloatArray
     t_s: float
     t0_s: float
+    centre: FloatArray
 
 
 def update_residuals(state: Residuals | None, normal_w: FloatArray, direction_w: FloatArray, sigma_n: float,
-                     t_s: float, memory_s: float) -> Residuals:
-    """Fold one frame's ``normal - direction`` (both unit, world frame) in, weighted by ``1 / sigma_n^2``; what
-    came before fades with time constant ``memory_s``."""
+                     t_s: float, memory_s: float, centre: FloatArray, restart_mm: float) -> Residuals:
+    """Fold one frame's ``normal - direction`` (both unit, world frame; the direction from the tracked centre at
+    ``centre``) in, weighted by ``1 / sigma_n^2``; what came before fades with time constant ``memory_s``. A
+    centre more than ``restart_mm`` from the one before (the centre started anew), or time going back, starts the
+    average anew: the old differences were taken against another centre."""
     w = 1.0 / max(sigma_n, 1e-6) ** 2
     r = np.asarray(normal_w, dtype=np.float64) - np.asarray(direction_w, dtype=np.float64)
-    if state is None:
-        return Residuals(w, w * r, t_s, t_s)
-    fade = math.exp(-max(0.0, t_s - state.t_s) / memory_s)
-    return Residuals(fade * state.sum_w + w, fade * state.sum_wr + w * r, t_s, state.t0_s)
+    c = np.asarray(centre, dtype=np.float64)
+    if state is None or t_s < state.t_s or float(np.linalg.norm(c - state.centre)) > restart_mm:
+        return Residuals(w, w * r, t_s, t_s, c)
+    fade = math.exp(-(t_s - state.t_s) / memory_s)
+    return Residuals(fade * state.sum_w + w, fade * state.sum_wr + w * r, t_s, state.t0_s, c)
 
 
 def centre_biased(state: Residuals, direction_sigma: float, sigmas: float, least_s: float = 0.0,

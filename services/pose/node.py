@@ -36,6 +36,7 @@ from services.pose.config import PoseConfig
 from services.pose.core import (
     AmbiguityState,
     CirclePose,
+    Eyeball,
     Gaze,
     PoseError,
     PoseFilterState,
@@ -143,7 +144,7 @@ class PoseNode:
             return
         if self._camera is None or not self._camera.same_as(camera):
             # capture repeats camera_info every N frames: only a new calibration restarts the history
-            self._filter, self._ambiguity, self._disagree_since, self._residuals = None, None, None, None
+            self._forget_history()
         self._camera = camera
 
     def _set_arm_state(self, msg: ArmState) -> None:
@@ -200,8 +201,8 @@ class PoseNode:
         if world != self._world:
             if self._world is not None:
                 self.counters["world_changed"] += 1
-            self._world, self._ambiguity, self._filter, self._disagree_since = world, None, None, None
-            self._residuals = None
+            self._world = world
+            self._forget_history()
         history = self._recent_history(t_s)
         ep = self._eyeball_params
         axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
@@ -210,7 +211,7 @@ class PoseNode:
         ball = self._ambiguity.eyeball if cfg.gaze_fusion else None
         depth = self._ambiguity_params.depth_mm
         gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, axis)
-        if self._stale_centre(gaze, t_s) or self._biased_centre(gaze, choice.pose.normal, T, t_s):
+        if self._stale_centre(gaze, t_s) or self._biased_centre(gaze, choice.pose.normal, ball, T, t_s):
             self._ambiguity = replace(self._ambiguity, eyeball=None)
             self.counters["gaze.centre_forgotten"] += 1
             self._residuals, self._disagree_since = None, None
@@ -250,6 +251,11 @@ class PoseNode:
             gaze_sigma_deg=math.degrees(gaze.sigma_rad),
         )
 
+    def _forget_history(self) -> None:
+        """A new calibration or world frame: the filter, the ambiguity's tracks and tracked centre, and the
+        checks kept on that centre start anew."""
+        self._filter, self._ambiguity, self._disagree_since, self._residuals = None, None, None, None
+
     def _stale_centre(self, gaze: Gaze, t_s: float) -> bool:
         """Whether the tracked eyeball centre has disagreed with the normals, each time the surer of the two, for
         ``disagree_forget_s`` in a row (see ``PoseConfig.untrack_unresolved``): then it is the stale one."""
@@ -263,20 +269,21 @@ class PoseNode:
         self._disagree_since = None
         return True
 
-    def _biased_centre(self, gaze: Gaze, normal: FloatArray, T: FloatArray, t_s: float) -> bool:
+    def _biased_centre(self, gaze: Gaze, normal: FloatArray, ball: Eyeball | None, T: FloatArray,
+                       t_s: float) -> bool:
         """Whether the fused frames' normals, averaged over ``centre_bias_memory_s`` (for at least a quarter of
-        it), show the tracked centre is off (see ``core.centre_biased``); counts ``gaze.centre_biased``."""
-        if gaze.direction is None:
+        it) against the tracked centre ``ball``, show it is off (see ``core.centre_biased``); counts
+        ``gaze.centre_biased``."""
+        if gaze.direction is None or ball is None:
             self._residuals = None
             return False
         if not gaze.fused:
             return False  # a frame outside the gate is an outlier or a moved head: the disagreement rules decide
         cfg = self.config
-        if self._residuals is not None and t_s < self._residuals.t_s:
-            self._residuals = None
         R = T[:3, :3]
         self._residuals = update_residuals(self._residuals, R @ normal, R @ gaze.direction, gaze.ellipse_sigma_rad, t_s,
-                                           cfg.centre_bias_memory_s)
+                                           cfg.centre_bias_memory_s, ball.center,
+                                           self._eyeball_params.outlier_floor_mm)
         if not centre_biased(self._residuals, gaze.direction_sigma_rad, cfg.centre_bias_sigmas,
                              0.25 * cfg.centre_bias_memory_s, math.radians(cfg.gaze_gate_floor_deg)):
             return False
