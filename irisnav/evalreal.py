@@ -29,6 +29,7 @@ from irisnav.inproc import InprocGraph, Stage
 from irisnav.realdata import (
     AnnotationSet,
     Entry,
+    View,
     ellipse_iou,
     is_found,
     load_annotations,
@@ -41,6 +42,7 @@ from services.arm.config import ArmConfig
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
 from services.common.calibration import calibration_of
+from services.common.errors import BadInput
 from services.common.geometry import Ellipse
 from services.detect.config import DetectConfig
 from services.detect.core import Detector
@@ -51,6 +53,7 @@ from services.pose.config import PoseConfig
 from services.pose.node import GAZE_ONLY, PoseNode
 
 PHOTO_CLIP = 3
+AS_IS = View()  # the images as they are
 ARM = ArmConfig()  # the arm's confidence thresholds, as it runs by default
 
 
@@ -124,10 +127,10 @@ def score_eye(entry: Entry, eye: EyePose | None) -> Scored:
 
 
 def score_photos(ann: AnnotationSet, entries: list[Entry], tracker: Tracker, focal_scale: float,
-                 bar: Progress | None) -> list[Scored]:
+                 bar: Progress | None, view: View = AS_IS) -> list[Scored]:
     out = []
-    for e in entries:
-        img = read_image(ann.resolve(e.image))
+    for raw in entries:
+        img, e = view.apply(read_image(ann.resolve(raw.image)), raw)
         eyes = list(tracker.run([img] * PHOTO_CLIP, focal_scale, 30.0))
         out.append(score_eye(e, eyes[-1]))
         if bar:
@@ -136,7 +139,7 @@ def score_photos(ann: AnnotationSet, entries: list[Entry], tracker: Tracker, foc
 
 
 def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker: Tracker,
-                   bar: Progress | None) -> tuple[list[Scored], list[float]]:
+                   bar: Progress | None, view: View = AS_IS) -> tuple[list[Scored], list[float]]:
     """Track the whole sequence; score its annotated frames; the tracked centre's frame-to-frame moves."""
     spec = ann.sequences[name]
     files = ann.sequence_frames(name)
@@ -146,8 +149,11 @@ def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker:
     prev: EyePose | None = None
 
     def frames() -> Iterable[np.ndarray]:
-        for f in files:
-            yield read_image(f)
+        for i, f in enumerate(files):
+            img, e = view.apply(read_image(f), want.get(i, Entry(str(f))))
+            if i in want:
+                want[i] = e
+            yield img
             if bar:
                 bar.update()
 
@@ -229,8 +235,10 @@ def _tile(img: np.ndarray, s: Scored, width: int = 260) -> np.ndarray:
     return t
 
 
-def overlay_sheet(ann: AnnotationSet, scored: Sequence[Scored], path: Path, cols: int = 8) -> None:
-    tiles = [_tile(read_image(ann.resolve(s.entry.image)), s) for s in scored]
+def overlay_sheet(ann: AnnotationSet, scored: Sequence[Scored], path: Path, cols: int = 8,
+                  view: View = AS_IS) -> None:
+    """The tiles of ``scored`` (their entries already through ``view``: the images are put through it too)."""
+    tiles = [_tile(view.apply(read_image(ann.resolve(s.entry.image)), s.entry)[0], s) for s in scored]
     if not tiles:
         return
     h = max(t.shape[0] for t in tiles)
@@ -244,8 +252,9 @@ def overlay_sheet(ann: AnnotationSet, scored: Sequence[Scored], path: Path, cols
 
 def evaluate_real(path: Path, model: str | None, splits: Sequence[str], photo_focal_scale: float = 1.5,
                   sheet: Path | None = None, progress: bool = True,
-                  fit_config: FitConfig | None = None) -> dict[str, Any]:
-    """Figures per (set, split) for the checked entries of annotation file ``path``."""
+                  fit_config: FitConfig | None = None, view: View = AS_IS) -> dict[str, Any]:
+    """Figures per (set, split) for the checked entries of annotation file ``path``, its images seen through
+    ``view`` (another camera: mono, NIR-like, more pixels, a close-up; the keys then end in ``@`` and its name)."""
     ann = load_annotations(path)
     checked = [e for e in ann.entries if e.checked and e.split in splits]
     tracker = Tracker(model, fit_config)
@@ -253,28 +262,32 @@ def evaluate_real(path: Path, model: str | None, splits: Sequence[str], photo_fo
     all_scored: list[Scored] = []
     photos = [e for e in checked if e.sequence is None]
     seqs = sorted({e.sequence for e in checked if e.sequence is not None})
+    if seqs and view.photos_only:
+        raise BadInput(f"{path}: --view {view.name} applies to photos only, and this file has sequences "
+                       f"({', '.join(seqs)})")
+    tag = "" if view.kind == "as-is" else f"@{view.name}"
     total = len(photos) + sum(len(ann.sequence_frames(s)) for s in seqs)
     bar = Progress(total, f"eval --real {path.name}") if progress else None
     for split in splits:
         ph = [e for e in photos if e.split == split]
         if ph:
-            sc = score_photos(ann, ph, tracker, photo_focal_scale, bar)
-            out[f"photos/{split}"] = figures(sc)
+            sc = score_photos(ann, ph, tracker, photo_focal_scale, bar, view)
+            out[f"photos/{split}{tag}"] = figures(sc)
             all_scored += sc
     for name in seqs:
         ents = [e for e in checked if e.sequence == name]
-        sc, moves = score_sequence(ann, name, ents, tracker, bar)
+        sc, moves = score_sequence(ann, name, ents, tracker, bar, view)
         all_scored += sc
         for split in splits:
             part = [s for s in sc if s.entry.split == split]
             if part:
-                out[f"{name}/{split}"] = figures(part, moves if len(splits) == 1 else None)
-        out[f"{name}/sequence"] = {"frames": len(ann.sequence_frames(name)),
+                out[f"{name}/{split}{tag}"] = figures(part, moves if len(splits) == 1 else None)
+        out[f"{name}/sequence{tag}"] = {"frames": len(ann.sequence_frames(name)),
                                    "jitter_px": figures(sc, moves)["jitter_px"]}
     if bar:
         bar.close()
     if sheet is not None:
-        overlay_sheet(ann, all_scored, sheet)
+        overlay_sheet(ann, all_scored, sheet, view=view)
     return out
 
 

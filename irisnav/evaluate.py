@@ -191,6 +191,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--fit-set", action="append", default=[], metavar="KEY=VALUE",
                    help="a fit setting (as the fit stage's --set), e.g. min_confidence=0")
     p.add_argument("--photo-focal-scale", type=float, default=1.5, help="with --real: photos' f in image widths")
+    from irisnav.realdata import VIEW_HELP
+
+    p.add_argument("--view", action="append", default=[], metavar="VIEW",
+                   help=f"with --real: score the images as another camera sees them (repeatable, each its own rows): "
+                        f"{VIEW_HELP}")
     args = p.parse_args(argv)
     setup_logging("eval")
     if args.real:
@@ -241,21 +246,31 @@ def _fit_config(overrides: list[str]) -> FitConfig:
 
 def main_real(args: argparse.Namespace) -> int:
     from irisnav.evalreal import HEADERS, evaluate_real, rows_of
+    from irisnav.realdata import parse_view
 
     splits = ["train", "val"] if args.split == "all" else [args.split]
     figs: dict[str, Any] = {}
     try:
         fit_cfg = _fit_config(args.fit_set)
+        views = [parse_view(v) for v in args.view] or [parse_view("as-is")]
         for path in args.real:
-            sheet = args.sheet if args.sheet and len(args.real) == 1 else path.with_suffix(".sheet.png")
-            f = evaluate_real(path, args.model, splits, args.photo_focal_scale, sheet, fit_config=fit_cfg)
+            f: dict[str, Any] = {}
+            sheets = []
+            for view in views:
+                sheet = args.sheet if args.sheet and len(args.real) == 1 else path.with_suffix(".sheet.png")
+                if view.kind != "as-is":  # each view its own sheet, beside the plain one
+                    sheet = sheet.with_name(f"{sheet.stem}.{view.name.replace('=', '')}{sheet.suffix}")
+                f.update(evaluate_real(path, args.model, splits, args.photo_focal_scale, sheet, fit_config=fit_cfg,
+                                       view=view))
+                sheets.append(("" if view.kind == "as-is" else f" ({view.name})", sheet))
             figs[path.name] = f
             print(table(f"{path.name} (split {args.split}): found = tracked, centre within 0.25 r, radius within 15 %",
                         HEADERS, rows_of(f)))
             for name, v in f.items():
-                if name.endswith("/sequence"):
+                if "/sequence" in name:
                     print(f"{name}: {v['frames']} frames, tracked-centre jitter {v['jitter_px']}")
-            print(f"overlay sheet: {sheet}")
+            for label, sheet in sheets:
+                print(f"overlay sheet{label}: {sheet}")
     except BadInput as exc:
         print(f"irisnav eval: {exc}", file=sys.stderr)
         return 2

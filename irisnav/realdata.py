@@ -28,7 +28,7 @@ import json
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -271,3 +271,85 @@ def visible_iris_box(e: Ellipse, eye_box: tuple[float, float, float, float] | No
 
 def percentile(values: Sequence[float], q: float) -> float | None:
     return float(np.percentile(np.asarray(values, float), q)) if values else None
+
+
+# ------------------------------------------------------------------ views: the same eyes as other cameras see them
+
+VIEW_HELP = ("as-is; mono (grey, delivered as mono8); red (the red channel as mono8: the visible band nearest to NIR, "
+             "where irises brighten and the sclera's contrast weakens); enlarge=K (K x the pixels, 1 < K <= 8: the "
+             "softer limbus a higher-resolution camera sees); close=F (photos: a 640x480 close-up in which the "
+             "iris spans F of the height, 0 < F <= 0.95)")
+
+
+@dataclass(frozen=True)
+class View:
+    """An annotated image as another camera would see it: ``apply`` maps the image and its entry (limbus and boxes
+    follow the pixels: pixel centres map as x' = s (x + 0.5) - 0.5 for a scale, directly for the close-up's warp)."""
+
+    kind: str = "as-is"
+    value: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return self.kind if self.kind in ("as-is", "mono", "red") else f"{self.kind}={self.value:g}"
+
+    @property
+    def photos_only(self) -> bool:
+        return self.kind == "close"
+
+    def apply(self, img: np.ndarray, entry: Entry) -> tuple[np.ndarray, Entry]:
+        if self.kind == "as-is":
+            return img, entry
+        if self.kind in ("mono", "red"):
+            if img.ndim == 2:
+                return img, entry
+            return (cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if self.kind == "mono" else
+                    np.ascontiguousarray(img[:, :, 2])), entry
+        if self.kind == "enlarge":
+            s = self.value
+            out = cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_CUBIC)
+            m = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5]])
+            return out, _mapped(entry, m, s)
+        assert self.kind == "close"
+        if entry.limbus is None:
+            raise BadInput(f"{entry.image}: a close-up view needs the entry's limbus")
+        w, h = 640, 480
+        s = self.value * h / (2.0 * entry.limbus.a)
+        m = np.array([[s, 0.0, w / 2 - s * entry.limbus.cx], [0.0, s, h / 2 - s * entry.limbus.cy]])
+        out = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        return out, _mapped(entry, m, s)
+
+
+def _mapped(entry: Entry, m: np.ndarray, s: float) -> Entry:
+    """``entry`` through the similarity ``m`` (2x3, scale ``s``, no rotation)."""
+    def pt(x: float, y: float) -> tuple[float, float]:
+        return float(m[0, 0] * x + m[0, 2]), float(m[1, 1] * y + m[1, 2])
+
+    def box(b: tuple[float, float, float, float] | None) -> tuple[float, float, float, float] | None:
+        return None if b is None else (*pt(b[0], b[1]), *pt(b[2], b[3]))
+
+    e = entry.limbus
+    lim = None if e is None else Ellipse(*pt(e.cx, e.cy), e.a * s, e.b * s, e.angle_deg)
+    return replace(entry, limbus=lim, iris_box=box(entry.iris_box), eye_box=box(entry.eye_box),
+                   uncertainty_px=entry.uncertainty_px * s)
+
+
+def parse_view(text: str) -> View:
+    """``--view`` text (see ``VIEW_HELP``); BadInput naming what is wrong."""
+    kind, _, value = text.partition("=")
+    if kind in ("as-is", "mono", "red"):
+        if value:
+            raise BadInput(f"--view {text}: {kind} takes no value")
+        return View(kind)
+    if kind not in ("enlarge", "close"):
+        raise BadInput(f"--view {text}: unknown view {kind!r} (one of: {VIEW_HELP})")
+    try:
+        v = float(value)
+    except ValueError:
+        raise BadInput(f"--view {text}: {kind} needs a number, as {kind}={'3' if kind == 'enlarge' else '0.7'}") \
+            from None
+    if kind == "enlarge" and not (math.isfinite(v) and 1.0 < v <= 8.0):
+        raise BadInput(f"--view {text}: enlarge must be in (1, 8], got {v:g}")
+    if kind == "close" and not (math.isfinite(v) and 0.0 < v <= 0.95):
+        raise BadInput(f"--view {text}: close must be in (0, 0.95], got {v:g}")
+    return View(kind, v)

@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 
 from irisnav.evalreal import evaluate_real
+from irisnav.realdata import View
 
 REAL = Path(__file__).parent / "data" / "real"
 
@@ -24,6 +25,12 @@ def photos(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
+def photos_mono() -> dict[str, Any]:
+    """The same photos delivered as a mono8 camera's (capture, detect and fit with no colour to lean on)."""
+    return evaluate_real(REAL / "photos.json", None, ["val"], progress=False, view=View("mono"))["photos/val@mono"]
+
+
+@pytest.fixture(scope="module")
 def surgery() -> dict[str, Any]:
     return evaluate_real(REAL / "surgery.json", None, ["val"], progress=False)
 
@@ -33,6 +40,13 @@ def test_real_photos_validation_floors(photos: dict[str, Any]) -> None:
     assert photos["found_rate"] >= FLOORS["photos"]["found_rate"], photos
     assert photos["precision"] >= FLOORS["photos"]["precision"], photos
     assert photos["centre_err_px"]["median"] <= FLOORS["photos"]["centre_err_median_px"], photos
+
+
+def test_real_photos_seen_by_a_mono_camera_validation_floors(photos_mono: dict[str, Any]) -> None:
+    assert photos_mono["images"] == 16
+    assert photos_mono["found_rate"] >= FLOORS["photos_mono"]["found_rate"], photos_mono
+    assert photos_mono["precision"] >= FLOORS["photos_mono"]["precision"], photos_mono
+    assert photos_mono["centre_err_px"]["median"] <= FLOORS["photos_mono"]["centre_err_median_px"], photos_mono
 
 
 def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
@@ -54,8 +68,10 @@ def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
 #: (machine-to-machine float differences). The issue's targets met: surgery found and precision; not yet: surgery
 #: jitter 0.5 px (0.52), photos found 0.90 and precision 0.98 (the detector boxes a dark iris's pupil
 #: on "james": the fit loses most of those now rather than track them, but cannot find the limbus outside a crop
-#: cut to the pupil).
+#: cut to the pupil). The photos as a mono8 camera delivers them (``--view mono``): found 0.625, precision 0.667,
+#: 2.25 px (colour's fit channel no longer picks the iris out: two fits more on a too-small box, tracked wrong).
 FLOORS: dict[str, dict[str, float]] = {
     "photos": {"found_rate": 0.62, "precision": 0.76, "centre_err_median_px": 1.6},
+    "photos_mono": {"found_rate": 0.56, "precision": 0.6, "centre_err_median_px": 2.6},
     "surgery": {"found_rate": 0.92, "precision": 0.96, "centre_err_median_px": 7.0, "jitter_median_px": 0.65},
 }

@@ -1,0 +1,109 @@
+"""``irisnav eval --real --view``: the annotated images as other cameras see them (mono, NIR-like red, more pixels,
+a close-up), their annotations following the pixels, and clear errors for a bad view."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from irisnav.evalreal import evaluate_real
+from irisnav.evaluate import main
+from irisnav.realdata import Entry, View, parse_view
+from services.common.errors import BadInput
+from services.common.geometry import Ellipse
+
+
+def _eye(shape: tuple[int, int] = (120, 160)) -> tuple[np.ndarray, Entry]:
+    """A dark disc (the iris) on a light ground, drawn at 8x and reduced, and its entry."""
+    h, w = shape
+    lim = Ellipse(70.3, 55.6, 24.0, 20.0, 30.0)
+    big = np.full((h * 8, w * 8, 3), (200, 210, 230), np.uint8)
+    cv2.ellipse(big, ((lim.cx * 8 + 3.5, lim.cy * 8 + 3.5), (lim.a * 16, lim.b * 16), lim.angle_deg), (40, 60, 90),
+                -1, cv2.LINE_AA)
+    img = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+    return img, Entry(image="eye.png", limbus=lim, iris_box=(40.0, 30.0, 100.0, 80.0), eye_box=(10.0, 20.0, 150.0,
+                                                                                                90.0),
+                      uncertainty_px=1.0, checked=True)
+
+
+def _dark_centroid(img: np.ndarray) -> tuple[float, float, float]:
+    """Centroid (x, y) and area of the dark pixels."""
+    grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    m = cv2.moments((grey < 130).astype(np.uint8), binaryImage=True)
+    return m["m10"] / m["m00"], m["m01"] / m["m00"], m["m00"]
+
+
+@pytest.mark.parametrize("text", ["enlarge=3", "enlarge=2.5", "close=0.7", "close=0.3"])
+def test_scaled_views_move_the_annotation_with_the_pixels(text: str) -> None:
+    img, entry = _eye()
+    out, moved = parse_view(text).apply(img, entry)
+    assert moved.limbus is not None and entry.limbus is not None
+    cx, cy, area = _dark_centroid(out)
+    lim = moved.limbus
+    assert math.hypot(cx - lim.cx, cy - lim.cy) < 0.02 * lim.a
+    assert area == pytest.approx(math.pi * lim.a * lim.b, rel=0.03)
+    s = lim.a / entry.limbus.a
+    assert moved.uncertainty_px == pytest.approx(entry.uncertainty_px * s)
+    assert moved.iris_box is not None and entry.iris_box is not None
+    assert moved.iris_box[2] - moved.iris_box[0] == pytest.approx(s * (entry.iris_box[2] - entry.iris_box[0]))
+    if text.startswith("close"):
+        assert out.shape[:2] == (480, 640)
+        assert 2 * lim.a == pytest.approx(float(text.split("=")[1]) * 480)
+        assert (lim.cx, lim.cy) == pytest.approx((320.0, 240.0))
+    else:
+        assert out.shape[:2] == (round(120 * s), round(160 * s))
+
+
+def test_mono_views_are_single_channel_and_keep_the_annotation() -> None:
+    img, entry = _eye()
+    mono, same = View("mono").apply(img, entry)
+    red, same_red = View("red").apply(img, entry)
+    assert mono.ndim == 2 and red.ndim == 2 and same == entry and same_red == entry
+    assert np.array_equal(red, img[:, :, 2])
+    assert View("mono").apply(mono, entry)[0] is mono  # already mono: as it is
+
+
+@pytest.mark.parametrize("text,words", [("fisheye", "unknown view"), ("enlarge=1", "(1, 8]"),
+                                        ("enlarge=x", "needs a number"), ("close=0", "(0, 0.95]"),
+                                        ("mono=2", "takes no value")])
+def test_bad_views_are_named(text: str, words: str) -> None:
+    with pytest.raises(BadInput, match=re.escape(words)):
+        parse_view(text)
+
+
+def test_close_up_needs_a_limbus_and_photos(tmp_path: Path) -> None:
+    img, entry = _eye()
+    with pytest.raises(BadInput, match="eye.png"):
+        View("close", 0.7).apply(img, Entry(image="eye.png"))
+    cv2.imwrite(str(tmp_path / "frame_000.png"), img)
+    ann = {"version": 1, "sequences": {"clip": {"frames": "frame_*.png", "fps": 25.0, "focal_scale": 1.0}},
+           "entries": [{**entry.to_json(), "image": "frame_000.png", "sequence": "clip", "frame": 0}]}
+    (tmp_path / "seq.json").write_text(json.dumps(ann))
+    with pytest.raises(BadInput, match="photos only"):
+        evaluate_real(tmp_path / "seq.json", None, ["train"], progress=False, view=View("close", 0.7))
+
+
+def test_eval_real_reports_each_view_in_its_own_rows(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    img, entry = _eye()
+    cv2.imwrite(str(tmp_path / "eye.png"), img)
+    (tmp_path / "photos.json").write_text(json.dumps({"version": 1, "sequences": {}, "entries": [entry.to_json()]}))
+    out = tmp_path / "out.json"
+    args = ["--real", str(tmp_path / "photos.json"), "--split", "train", "--json", str(out)]
+    assert main([*args, "--view", "as-is", "--view", "mono", "--view", "enlarge=2"]) == 0
+    figs = json.loads(out.read_text())["real"]["photos.json"]
+    assert set(figs) == {"photos/train", "photos/train@mono", "photos/train@enlarge=2"}
+    assert all(f["images"] == 1 for f in figs.values())
+    printed = capsys.readouterr().out
+    assert f"overlay sheet: {tmp_path / 'photos.sheet.png'}" in printed
+    for name in ("mono", "enlarge=2"):
+        assert f"overlay sheet ({name})" in printed
+    for sheet in ("photos.sheet.png", "photos.sheet.mono.png", "photos.sheet.enlarge2.png"):
+        assert (tmp_path / sheet).exists()
+    assert main([*args, "--view", "sideways"]) == 2
+    assert "sideways" in capsys.readouterr().err
