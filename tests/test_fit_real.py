@@ -158,6 +158,17 @@ def test_edges_on_a_straight_run_are_told_from_the_limbus() -> None:
     keep = np.ones(CFG.rays, dtype=bool)
     keep[[15, 20, 27]] = False
     assert straight_edges(edges[keep], rays[keep], e, CFG)[12:31].all()
+    # a stray edge on the run (a glint on the blade, a crypt of the iris beside it) neither hides the run nor is
+    # called straight itself (before the line was fitted again without it, the run around it went undetected: a
+    # drape's edge across the real surgery view held the fit's top, which then crept under the knife frame by frame)
+    stray = edges.copy()
+    stray[[18, 29]] += 8.0 * np.array([math.cos(t[18]), math.sin(t[18])])
+    flagged = straight_edges(stray, rays, e, CFG)
+    assert flagged[12:18].all() and flagged[19:29].all() and flagged[30:34].all(), np.flatnonzero(flagged)
+    assert not flagged[18] and not flagged[29]
+    bent = arc.copy()  # nor does leaving strays out make a limbus arc straight
+    bent[[18, 29]] = stray[[18, 29]]
+    assert not straight_edges(bent, rays, e, CFG).any()
     # a 20 px iris: the arc's sagitta over such a run is about a pixel, the edges' noise: nothing is told
     small = Ellipse(50.0, 50.0, 20.0, 18.0, 0.0)
     pts = ellipse_points(small, t)

@@ -60,7 +60,9 @@ def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
 
 
 #: measured (this model, these settings): photos val found 0.688, precision 0.846, centre error median 1.44 px;
-#: surgery val found 0.962, precision 1.000, centre error median 4.1 px, sequence jitter median 0.52 px. Before
+#: surgery val found 1.000, precision 1.000, centre error median 4.8 px, sequence jitter median 0.55 px (before a
+#: straight run's stray edges were left out of its line: 0.962 / 1.000 / 4.1 px / 0.52 px, and on the training
+#: frames 3.9 px, now 2.5 px; with the inlier distance at 0.02 r the track had crept under the knife, 28.9 px). Before
 #: the fit left out straight edges (the knife's, the drape's): surgery found 1.000 but 21.4 px off (the knife's
 #: edge taken for the limbus' right arc), jitter 0.50-0.52 px; the frame lost now is a moving eye's whose fit
 #: disagrees with the tracked eyeball centre (the pose publishes it untracked). Before the fit's pupil checks and

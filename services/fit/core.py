@@ -745,13 +745,24 @@ def ellipse_points(e: Ellipse, t: FloatArray) -> FloatArray:
 def _line_rms(p: FloatArray, have: NDArray[np.bool_]) -> FloatArray:
     """RMS distance of each window's points (``p``: windows x samples x 2, ``have`` the samples present) from
     their own best line (the smaller eigenvalue of their covariance)."""
+    return _line_fit(p, have)[0]
+
+
+def _line_fit(p: FloatArray, have: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray]:
+    """:func:`_line_rms`, and each sample's distance from its window's line."""
     n = have.sum(axis=1)
     w = have.astype(np.float64)
     m = (p * w[..., None]).sum(axis=1) / np.maximum(n, 1)[:, None]
     d = (p - m[:, None, :]) * w[..., None]
     sxx, syy, sxy = (d[..., 0] ** 2).sum(axis=1), (d[..., 1] ** 2).sum(axis=1), (d[..., 0] * d[..., 1]).sum(axis=1)
     small = 0.5 * (sxx + syy) - np.sqrt(0.25 * (sxx - syy) ** 2 + sxy**2)
-    return np.asarray(np.sqrt(np.maximum(small, 0.0) / np.maximum(n, 1)), dtype=np.float64)
+    # the line's normal: the covariance's eigenvector of the smaller eigenvalue
+    nx, ny = sxy, small - sxx
+    flat = np.hypot(nx, ny) < 1e-12  # already diagonal: the normal is an axis
+    nx, ny = np.where(flat, np.where(sxx <= syy, 1.0, 0.0), nx), np.where(flat, np.where(sxx <= syy, 0.0, 1.0), ny)
+    norm = np.hypot(nx, ny)
+    dist = np.abs(d[..., 0] * (nx / norm)[:, None] + d[..., 1] * (ny / norm)[:, None])
+    return np.asarray(np.sqrt(np.maximum(small, 0.0) / np.maximum(n, 1)), dtype=np.float64), dist
 
 
 def straight_edges(pts: FloatArray, rays: NDArray[np.intp], e: Ellipse, cfg: FitConfig) -> NDArray[np.bool_]:
@@ -784,9 +795,14 @@ def straight_edges(pts: FloatArray, rays: NDArray[np.intp], e: Ellipse, cfg: Fit
     ks, have = ks[full], have[full]
     own = ellipse_points(e, ks.reshape(-1) * (2.0 * math.pi / n_rays)).reshape(len(ks), span + 1, 2)
     got = pts[np.where(have, index[ks], 0)]
-    sagitta = _line_rms(own, have)
-    straight = (sagitta >= cfg.straight_min_px) & (_line_rms(got, have) < cfg.straight_ratio * sagitta)
-    out[index[ks[straight]][have[straight]]] = True
+    # a stray edge or two on the run (a glint on the blade, an iris crypt) must not hide it: the edges farther than
+    # twice the RMS from the line are left out of the window and the line fitted again
+    rms, dist = _line_fit(got, have)
+    on = have & (dist <= 3.0 * rms[:, None])
+    on &= (on.sum(axis=1) >= 0.75 * (span + 1))[:, None]
+    sagitta = _line_rms(own, on)
+    straight = on.any(axis=1) & (sagitta >= cfg.straight_min_px) & (_line_rms(got, on) < cfg.straight_ratio * sagitta)
+    out[index[ks[straight]][on[straight]]] = True
     return out
 
 
