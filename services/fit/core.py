@@ -796,7 +796,8 @@ def straight_edges(pts: FloatArray, rays: NDArray[np.intp], e: Ellipse, cfg: Fit
     own = ellipse_points(e, ks.reshape(-1) * (2.0 * math.pi / n_rays)).reshape(len(ks), span + 1, 2)
     got = pts[np.where(have, index[ks], 0)]
     # a stray edge or two on the run (a glint on the blade, an iris crypt) must not hide it: the edges farther than
-    # twice the RMS from the line are left out of the window and the line fitted again
+    # three times the RMS from the line are left out of the window and the line fitted again (twice left out more of
+    # the renderer's curved lid margins too: 5 more gaze flips of 300 on nir384)
     rms, dist = _line_fit(got, have)
     on = have & (dist <= 3.0 * rms[:, None])
     on &= (on.sum(axis=1) >= 0.75 * (span + 1))[:, None]
