@@ -13,16 +13,7 @@ import numpy as np
 import pytest
 
 from irisnav.realdata import visible_iris_box
-from irisnav.training.real import (
-    AUGMENT_VERSION,
-    RealEye,
-    RealSampler,
-    feather,
-    load_real_eyes,
-    place,
-    real_sample,
-    shade,
-)
+from irisnav.training.real import RealEye, RealSampler, feather, load_real_eyes, place, real_sample
 from services.common.geometry import Ellipse
 from services.detect.config import SHIPPED_MODEL
 
@@ -108,18 +99,3 @@ def test_load_real_eyes_takes_checked_entries_of_the_split_only(tmp_path: Path) 
     f.write_text(json.dumps({"version": 1, "entries": entries}))
     assert len(load_real_eyes([f], "train")) == 1 and len(load_real_eyes([f], "val")) == 1
     assert visible_iris_box(Ellipse(100, 75, 30, 28, 0), None, (200, 150))[0] == pytest.approx(70)
-
-
-def test_a_shadow_darkens_one_side_of_a_line_through_the_eye_only() -> None:
-    """The augmentation's shadow: beyond a line through the iris region the image is darkened (to 0.3-0.8 of
-    itself), on the near side it is left as it was; the sampler's name says which augmentation made a cached set."""
-    lim = Ellipse(160.0, 120.0, 40.0, 38.0, 0.0)
-    for seed in range(6):
-        img = np.full((240, 320, 3), 200, np.uint8)
-        shade(np.random.default_rng(seed), img, lim)
-        assert img.dtype == np.uint8 and img.shape == (240, 320, 3)
-        lo, hi = int(img.min()), int(img.max())
-        assert hi == 200 and 0.3 * 200 - 1 <= lo <= 0.8 * 200 + 1, (lo, hi)
-        dark = img[..., 0] < 0.95 * 200
-        assert 0.05 < dark.mean() < 0.95  # a line through the eye's region: both sides in the frame
-    assert RealSampler([_eye()]).__qualname__.startswith(f"real_v{AUGMENT_VERSION}_")

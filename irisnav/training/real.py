@@ -22,9 +22,6 @@ from irisnav.training.data import GtBox, Sample
 from services.common.geometry import Ellipse
 
 Image = NDArray[np.uint8]
-#: bumped when the augmentation changes, so that a cached set made the old way is not reused (3: shadows, strong
-#: colour casts and dim exposures)
-AUGMENT_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -158,28 +155,9 @@ def occlude(rng: np.random.Generator, img: Image, lim: Ellipse | None) -> None:
             cv2.circle(img, (int(ox), int(oy)), rad, (255, 255, 255), -1, cv2.LINE_AA)
 
 
-def shade(rng: np.random.Generator, img: Image, lim: Ellipse | None) -> None:
-    """A soft shadow across the eye, in place (a lid's, a glasses frame's, an instrument's, a hand's): the image beyond
-    a line at a random angle through the iris region darkened to 0.3-0.8 of itself, over an edge 0.1-0.6 iris radii
-    wide. The iris box does not change: the detector must box the iris whatever part of it is in shadow."""
-    h, w = img.shape[:2]
-    cx, cy, r = (w / 2, h / 2, h / 6) if lim is None else (lim.cx, lim.cy, lim.a)
-    ang = _u(rng, 0.0, 2.0 * math.pi)
-    off, soft = _u(rng, -0.8, 0.8) * r, max(1.0, _u(rng, 0.1, 0.6) * r)
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    d = (xs - cx) * math.cos(ang) + (ys - cy) * math.sin(ang) - off
-    t = np.clip(0.5 + d / (2.0 * soft), 0.0, 1.0)
-    t = t * t * (3.0 - 2.0 * t)  # smoothstep
-    factor = 1.0 - (1.0 - _u(rng, 0.3, 0.8)) * t
-    img[:] = np.clip(img * factor[..., None], 0, 255).astype(np.uint8)
-
-
 def camera(rng: np.random.Generator, img: Image) -> Image:
-    """White balance, gamma, contrast, blur, noise, JPEG, grayscale; now and then a strong colour cast (warm
-    indoor light, a microscope's lamp) and a dim exposure."""
+    """White balance, gamma, contrast, blur, noise, JPEG, grayscale."""
     f = img.astype(np.float32) / 255.0
-    if rng.random() < 0.25:
-        f *= np.array([_u(rng, 0.45, 1.2), _u(rng, 0.6, 1.2), _u(rng, 0.8, 1.5)], np.float32) * _u(rng, 0.35, 0.9)
     f *= np.array([_u(rng, 0.7, 1.3), _u(rng, 0.85, 1.15), _u(rng, 0.7, 1.3)], np.float32)
     f = np.clip(f, 0, 1) ** _log_u(rng, 0.6, 1.7)
     f = np.clip((f - 0.5) * _log_u(rng, 0.6, 1.4) + 0.5 + _u(rng, -0.15, 0.15), 0, 1)
@@ -214,8 +192,6 @@ def real_sample(rng: np.random.Generator, eyes: list[RealEye], size_hint: int) -
     img, lim, box = place(rng, eye, size_hint)
     if rng.random() < 0.5:
         occlude(rng, img, lim)
-    if rng.random() < 0.35:
-        shade(rng, img, lim)
     img = camera(rng, img)
     h, w = img.shape[:2]
     boxes: list[GtBox] = []
@@ -241,7 +217,7 @@ class RealSampler:
         digest = hashlib.sha1()
         for e in eyes:
             digest.update(e.image.tobytes() + repr((e.limbus, e.eye_box)).encode())
-        self.__qualname__ = f"real_v{AUGMENT_VERSION}_{len(eyes)}_{digest.hexdigest()[:10]}"
+        self.__qualname__ = f"real_{len(eyes)}_{digest.hexdigest()[:10]}"
 
     def __call__(self, rng: np.random.Generator, size_hint: int) -> Sample:
         return real_sample(rng, self.eyes, size_hint)
