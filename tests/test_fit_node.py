@@ -66,6 +66,23 @@ def test_fits_the_iris_and_copies_the_header(shot: Shot) -> None:
     assert decode(IrisFit, payload, encoding) == msg
 
 
+def test_a_box_the_detector_is_unsure_of_makes_no_sure_iris(shot: Shot) -> None:
+    """The iris box's detection score scales the confidence (full above 0.4, none at 0.15): the same clear eye in a
+    box scored 0.3 is found less sure, in one scored 0.16 (a speculum's wire loop on a real drape scored 0.2-0.3) it
+    is lost rather than tracked."""
+    assert shot.sclera_box is not None
+
+    def fit_with_score(score: float) -> IrisFit:
+        iris = Box(label="iris", class_id=0, score=score, x0=shot.iris_box[0], y0=shot.iris_box[1],
+                   x1=shot.iris_box[2], y1=shot.iris_box[3])
+        return only_fit(FitNode().handle("regions", regions(shot, boxes=(iris, box("sclera", shot.sclera_box, 1))),
+                                         now_ns=0))
+
+    sure, unsure, lost = fit_with_score(0.9), fit_with_score(0.3), fit_with_score(0.16)
+    assert sure.found and unsure.found and unsure.confidence == pytest.approx(sure.confidence * 0.6)
+    assert not lost.found and lost.reason == "low_confidence"
+
+
 def test_mono_crop(shot: Shot) -> None:
     gray = shot.crop.min(axis=2)
     h, w = gray.shape
@@ -154,7 +171,7 @@ def test_every_frame_gets_an_answer_in_order(shot: Shot) -> None:
 
 def test_an_unexpected_error_in_the_fit_is_contained(shot: Shot, monkeypatch: pytest.MonkeyPatch,
                                                      caplog: pytest.LogCaptureFixture) -> None:
-    def broken(*args: object) -> None:
+    def broken(*args: object, **kwargs: object) -> None:
         raise np.linalg.LinAlgError("singular")
 
     monkeypatch.setattr("services.fit.node.fit_iris", broken)

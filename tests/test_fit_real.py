@@ -17,6 +17,7 @@ from services.common.geometry import Ellipse
 from services.fit.config import FitConfig
 from services.fit.core import (
     box_agreement,
+    detection_agreement,
     ellipse_points,
     fit_iris,
     limbus_search,
@@ -113,6 +114,14 @@ def test_low_confidence_fits_are_not_found_but_keep_their_ellipse() -> None:
     assert res.found
     gated = fit_iris(img, (0, 0), box, None, msgspec.structs.replace(CFG, min_confidence=res.confidence + 0.01))
     assert not gated.found and gated.reason == "low_confidence" and gated.ellipse is not None
+
+
+def test_detection_agreement_maps_the_box_score_range() -> None:
+    assert detection_agreement(0.9, CFG) == 1.0 and detection_agreement(0.4, CFG) == pytest.approx(1.0)
+    assert detection_agreement(0.275, CFG) == pytest.approx(0.5) and detection_agreement(0.1, CFG) == 0.0
+    assert detection_agreement(0.2, msgspec.structs.replace(CFG, box_score_range=(0.3, 0.3))) == 1.0  # off
+    with pytest.raises(ValueError, match="box_score_range"):
+        msgspec.structs.replace(CFG, box_score_range=(0.5, 0.2)).validate()
 
 
 def _regions(img: np.ndarray, box: tuple[float, float, float, float], seq: int, stamp_ns: int) -> Regions:

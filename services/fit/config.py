@@ -168,6 +168,9 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     brighten beyond a shadowed sclera and glasses' rims ring the eye: a margin above that)"""
     pupil_ring_share: float = 0.6
     """that boundary counts only if its rise is at least this share of the fit's own"""
+    box_score_range: tuple[float, float] = (0.15, 0.4)
+    """the detector's score of the iris box that costs all of the confidence / nothing (see
+    ``core.detection_agreement``; low == high turns it off)"""
     min_inliers: int = 16
     min_inlier_fraction: float = 0.2
     """least (whiteness-weighted) inlier support as a fraction of the rays"""
@@ -249,6 +252,9 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             ("pupil_ring_range", all(math.isfinite(v) for v in self.pupil_ring_range)
              and 0.0 <= self.pupil_ring_range[0] <= self.pupil_ring_range[1],
              "must be (low, high) with 0 <= low <= high (low == high turns the check off)"),
+            ("box_score_range", all(math.isfinite(v) for v in self.box_score_range)
+             and 0.0 <= self.box_score_range[0] <= self.box_score_range[1] <= 1.0,
+             "must be (low, high) with 0 <= low <= high <= 1 (low == high turns it off)"),
             ("pupil_ring_share", math.isfinite(self.pupil_ring_share) and self.pupil_ring_share >= 0.0,
              "must be a finite number >= 0"),
             ("interior_contrast", math.isfinite(self.interior_contrast) and -1.0 <= self.interior_contrast < 1.0,

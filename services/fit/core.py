@@ -86,7 +86,8 @@ class FitResult:
 
 
 def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: BoxPx | None,
-             config: FitConfig, previous: Ellipse | None = None, previous_confidence: float = 0.0) -> FitResult:
+             config: FitConfig, previous: Ellipse | None = None, previous_confidence: float = 0.0,
+             box_score: float = 1.0) -> FitResult:
     """Fit the limbus ellipse inside ``iris_box``.
 
     ``crop`` is the eye-region image (HxW mono or HxWx3 BGR, uint8) whose top-left pixel is at
@@ -97,7 +98,8 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
     track's prediction, is refined first, on the edges near it (``track_search_frac``; geometric fit, no RANSAC):
     if that fit stays where the track is expected and its confidence is at least ``track_keep`` x
     ``previous_confidence`` (the track's last), it is taken without trying the other starts; otherwise it competes
-    with them, which must beat it by ``1 / track_keep``.
+    with them, which must beat it by ``1 / track_keep``. ``box_score`` is the detector's score of the iris box: a box it
+    is unsure of lowers the confidence (:func:`detection_agreement`).
     """
     mono = to_mono(crop)
     ox, oy = offset
@@ -116,6 +118,10 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
         fit = _fit_scaled(mono, crop, box, sclera, config, prev, scale, previous_confidence)
     else:
         fit = _fit_in_crop(mono, crop, box, sclera, config, prev, previous_confidence)
+    if fit.found:
+        fit = replace(fit, confidence=fit.confidence * detection_agreement(box_score, config))
+        if fit.confidence < config.min_confidence:
+            fit = replace(fit, found=False, reason="low_confidence")  # lost rather than wrong
     centre = None if sclera_box is None else ((sclera_box[0] + sclera_box[2]) / 2.0,
                                               (sclera_box[1] + sclera_box[3]) / 2.0)
     e = fit.ellipse
@@ -373,6 +379,18 @@ def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg
     if fit.found and fit.confidence < cfg.min_confidence:
         return replace(fit, found=False, reason="low_confidence")  # lost rather than wrong
     return fit
+
+
+def detection_agreement(score: float, cfg: FitConfig) -> float:
+    """In [0, 1]: the detector's score of the iris box mapped from ``box_score_range`` to 0..1 (1 above it, and
+    always 1 when the range is empty). A box the detector is unsure of makes no sure iris however well an ellipse
+    fits in it: on real surgical views without the eye, a speculum's wire loop over the drape, boxed at 0.2-0.3,
+    held a well-supported ellipse (confidence 0.1: tracked); real irises score 0.43-0.92, rendered ones 0.4-0.93
+    (a far eye's, found by the zoom pass, down to 0.15)."""
+    lo, hi = cfg.box_score_range
+    if hi <= lo:
+        return 1.0
+    return float(np.clip((score - lo) / (hi - lo), 0.0, 1.0))
 
 
 def eye_size_agreement(e: Ellipse, sclera: BoxPx | None, cfg: FitConfig) -> float:

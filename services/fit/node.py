@@ -86,7 +86,7 @@ class FitNode:
             pixels = _pixels(msg.crop)
             previous = self._previous(msg.header.stamp_ns)
             return fit_iris(pixels, (msg.crop.x0, msg.crop.y0), _xyxy(iris), sclera_box, self.config, previous,
-                            self._track_confidence if previous is not None else 0.0)
+                            self._track_confidence if previous is not None else 0.0, box_score=iris.score)
         except FitInputError as exc:
             return self._reject(msg, exc.reason, str(exc))
         except (ValueError, cv2.error, np.linalg.LinAlgError) as exc:  # a bug, but never a crash
