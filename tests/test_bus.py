@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 import zenoh
 
 from schemas import EyePose, Header, RawImage
@@ -112,3 +113,37 @@ def test_multicast_scouting_is_off_by_default() -> None:
         "scouting/multicast/enabled") is False
     lease = zenoh_config("peer", [], [], lease_ms=1500)
     assert str(lease.get_json("transport/link/tx/lease")) == "1500"
+
+
+def test_a_stage_with_large_payloads_makes_its_shared_memory_pool_before_streaming(
+        port: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Making the pool took 50-80 ms: on the first crop past 64 KiB, in the middle of a closed-loop run, detect
+    stalled and the next frame was overwritten in its inbox. ``prepare_shm`` makes it up front; the large frames
+    sent after it make no pool of their own, and still arrive whole."""
+    made: list[int] = []
+    real = zenoh.shm.ShmProvider.default_backend
+
+    def counting(size: int):  # type: ignore[no-untyped-def]
+        made.append(size)
+        return real(size)
+
+    monkeypatch.setattr(zenoh.shm.ShmProvider, "default_backend", staticmethod(counting))
+    keys = Keys("t3", "c1")
+    a, b = _pair(port)
+    with a, b:
+        inbox = Inbox()
+        sub = subscribe(b, keys, inbox, "image", "queue")
+        pub = Publisher(a, keys)
+        assert pub.prepare_shm() and len(made) == 1
+        assert pub.prepare_shm() and len(made) == 1  # once
+        assert pub.wait_matching("image", 10.0, __import__("threading").Event())
+        frame = np.random.default_rng(1).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+        pub.put("image", frame_to_raw(frame, Header(seq=0, stamp_ns=1)))
+        item = inbox.get(timeout=10.0)
+        assert item is not None and len(made) == 1
+        msg = decode_for_topic(item)
+        assert isinstance(msg, RawImage) and np.array_equal(np.frombuffer(msg.data, np.uint8).reshape(frame.shape),
+                                                            frame)
+        assert not Publisher(a, keys, shm=False).prepare_shm()  # shared memory off: bytes, no pool
+        assert len(made) == 1
+        sub.undeclare()

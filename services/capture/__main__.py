@@ -83,6 +83,7 @@ def stream(svc: Service, cfg: CaptureConfig, source: Source, node: CaptureNode) 
         svc.subscribe("arm/state", "latest")
     if cfg.ack:
         svc.subscribe(cfg.ack, "queue")
+    svc.publisher.prepare_shm()  # frames are large: the pool is made before the first one, not while it is sent
     svc.ready()
     missing = svc.wait_alive(cfg.wait_alive, cfg.wait_alive_s)
     if missing:

@@ -147,6 +147,24 @@ class Publisher:
         self._use_shm = shm
         self.counters: collections.Counter[str] = collections.Counter()
 
+    def prepare_shm(self) -> bool:
+        """Make the shared-memory pool now, for a stage that publishes large payloads (capture's frames, detect's
+        crops): making it takes 50-80 ms, and done on the first payload large enough to use it, it stalled the stage
+        in the middle of a stream (detect, as the eye grew past 64 KiB of crop: the next frame overwritten in its
+        newest-only inbox). True if shared memory is usable; False (counted, logged) if not: bytes are sent then."""
+        if not self._use_shm:
+            return False
+        try:
+            if self._shm is None:
+                self._shm = zenoh.shm.ShmProvider.default_backend(SHM_POOL_BYTES)
+                # the pool's first allocation is slow too (its pages are mapped): make one now
+                self._shm.alloc(SHM_MIN_BYTES, policy=zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))
+        except zenoh.ZError as exc:
+            self.counters["shm_unavailable"] += 1
+            log.warning("shared memory unavailable (%s); large payloads go as bytes", exc)
+            return False
+        return True
+
     def _payload(self, data: bytes) -> bytes | zenoh.ZBytes:
         if not self._use_shm or len(data) < SHM_MIN_BYTES:
             return data

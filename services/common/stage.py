@@ -48,8 +48,13 @@ def stage_settings(cls: type[S], args: argparse.Namespace, section: str, flags: 
 
 
 def run_stage(name: str, args: argparse.Namespace, node: Node, inputs: Inputs,
-              tick: Callable[[int], Outputs] | None = None, tick_period_s: float = 0.2) -> int:
+              tick: Callable[[int], Outputs] | None = None, tick_period_s: float = 0.2,
+              large_payloads: bool = False) -> int:
+    """Subscribe to ``inputs`` and run ``node`` until stopped; a stage that publishes ``large_payloads`` (64 KiB and
+    more: images, crops) makes its shared-memory pool before it declares itself ready."""
     with open_service(name, args) as svc:
+        if large_payloads:
+            svc.publisher.prepare_shm()
         for topic, policy in inputs:
             svc.subscribe(topic, policy)
         run_loop(svc, name, node, tick, tick_period_s)

@@ -27,7 +27,8 @@ def body(args: argparse.Namespace) -> int:
         detector = open_detector(cfg)
     except (OSError, ValueError) as exc:
         raise BadInput(f"model {cfg.model_path()}: {exc}") from None
-    return run_stage("detect", args, DetectNode(cfg, detector), [("camera_info", "queue"), ("image", "latest")])
+    return run_stage("detect", args, DetectNode(cfg, detector), [("camera_info", "queue"), ("image", "latest")],
+                     large_payloads=True)  # the eye's crop
 
 
 def main(argv: Sequence[str] | None = None) -> int:
