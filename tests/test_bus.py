@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -30,13 +32,21 @@ def _wait(pred, timeout_s: float = 10.0) -> bool:  # type: ignore[no-untyped-def
     return False
 
 
-def test_typed_messages_cross_two_peers_on_loopback(port: int) -> None:
-    keys = Keys("t1", "c1")
+@contextlib.contextmanager
+def _image_link(port: int, keys: Keys) -> Iterator[tuple[Publisher, Inbox, zenoh.Session]]:
+    """Two peers on loopback: a publisher on the first, the second's inbox subscribed to "image"."""
     a, b = _pair(port)
     with a, b:
         inbox = Inbox()
         sub = subscribe(b, keys, inbox, "image", "queue")
-        pub = Publisher(a, keys)
+        try:
+            yield Publisher(a, keys), inbox, a
+        finally:
+            sub.undeclare()
+
+
+def test_typed_messages_cross_two_peers_on_loopback(port: int) -> None:
+    with _image_link(port, Keys("t1", "c1")) as (pub, inbox, _):
         assert pub.wait_matching("image", 10.0, __import__("threading").Event())
         frame = np.random.default_rng(0).integers(0, 255, (1080, 1920, 3), dtype=np.uint8)
         for seq in range(5):
@@ -50,7 +60,6 @@ def test_typed_messages_cross_two_peers_on_loopback(port: int) -> None:
         assert all(isinstance(m, RawImage) and np.array_equal(
             np.frombuffer(m.data, np.uint8).reshape(frame.shape), frame) for m in got)
         assert pub.counters["published.image"] == 5
-        sub.undeclare()
 
 
 def test_latest_inbox_keeps_only_the_newest_and_counts_skips() -> None:
@@ -129,11 +138,7 @@ def test_a_stage_with_large_payloads_makes_its_shared_memory_pool_before_streami
 
     monkeypatch.setattr(zenoh.shm.ShmProvider, "default_backend", staticmethod(counting))
     keys = Keys("t3", "c1")
-    a, b = _pair(port)
-    with a, b:
-        inbox = Inbox()
-        sub = subscribe(b, keys, inbox, "image", "queue")
-        pub = Publisher(a, keys)
+    with _image_link(port, keys) as (pub, inbox, a):
         assert pub.prepare_shm() and len(made) == 1
         assert pub.prepare_shm() and len(made) == 1  # once
         assert pub.wait_matching("image", 10.0, __import__("threading").Event())
@@ -146,4 +151,3 @@ def test_a_stage_with_large_payloads_makes_its_shared_memory_pool_before_streami
                                                             frame)
         assert not Publisher(a, keys, shm=False).prepare_shm()  # shared memory off: bytes, no pool
         assert len(made) == 1
-        sub.undeclare()
