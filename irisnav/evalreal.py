@@ -237,8 +237,11 @@ def _tile(img: np.ndarray, s: Scored, width: int = 260) -> np.ndarray:
 
 def overlay_sheet(ann: AnnotationSet, scored: Sequence[Scored], path: Path, cols: int = 8,
                   view: View = AS_IS) -> None:
-    """The tiles of ``scored`` (their entries already through ``view``: the images are put through it too)."""
-    tiles = [_tile(view.apply(read_image(ann.resolve(s.entry.image)), s.entry)[0], s) for s in scored]
+    """The tiles of ``scored``, whose entries went through ``view``: each image goes through it with its entry as
+    annotated (a close-up's warp is made from the annotated limbus, not from the one already moved)."""
+    annotated = {e.image: e for e in ann.entries}
+    tiles = [_tile(view.apply(read_image(ann.resolve(s.entry.image)), annotated[s.entry.image])[0], s)
+             for s in scored]
     if not tiles:
         return
     h = max(t.shape[0] for t in tiles)

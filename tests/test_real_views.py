@@ -105,5 +105,10 @@ def test_eval_real_reports_each_view_in_its_own_rows(tmp_path: Path, capsys: pyt
         assert f"overlay sheet ({name})" in printed
     for sheet in ("photos.sheet.png", "photos.sheet.mono.png", "photos.sheet.enlarge2.png"):
         assert (tmp_path / sheet).exists()
+    # the close-up's sheet shows the close-up: the disc in the middle of its tile (not the photo in a corner)
+    assert main([*args, "--view", "close=0.7"]) == 0
+    tile = cv2.imread(str(tmp_path / "photos.sheet.close0.7.png"))[:180, :260]  # the first tile, above its label
+    cx, cy, _ = _dark_centroid(tile)
+    assert abs(cx - 130) < 15 and abs(cy - 97) < 15, (cx, cy)
     assert main([*args, "--view", "sideways"]) == 2
     assert "sideways" in capsys.readouterr().err
