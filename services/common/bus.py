@@ -154,24 +154,27 @@ class Publisher:
         newest-only inbox). True if shared memory is usable; False (counted, logged) if not: bytes are sent then."""
         if not self._use_shm:
             return False
+        if self._shm is not None:
+            return True
         try:
-            if self._shm is None:
-                self._shm = zenoh.shm.ShmProvider.default_backend(SHM_POOL_BYTES)
-                # the pool's first allocation is slow too (its pages are mapped): make one now
-                self._shm.alloc(SHM_MIN_BYTES, policy=zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))
+            self._alloc(SHM_MIN_BYTES)  # the pool's first allocation is slow too (its pages are mapped)
         except zenoh.ZError as exc:
             self.counters["shm_unavailable"] += 1
             log.warning("shared memory unavailable (%s); large payloads go as bytes", exc)
             return False
         return True
 
+    def _alloc(self, size: int) -> zenoh.shm.ZShmMut:
+        """A buffer of ``size`` bytes from the pool, made on first use; raises zenoh.ZError when there is none."""
+        if self._shm is None:
+            self._shm = zenoh.shm.ShmProvider.default_backend(SHM_POOL_BYTES)
+        return self._shm.alloc(size, policy=zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))
+
     def _payload(self, data: bytes) -> bytes | zenoh.ZBytes:
         if not self._use_shm or len(data) < SHM_MIN_BYTES:
             return data
         try:
-            if self._shm is None:
-                self._shm = zenoh.shm.ShmProvider.default_backend(SHM_POOL_BYTES)
-            buf = self._shm.alloc(len(data), policy=zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))
+            buf = self._alloc(len(data))
         except zenoh.ZError as exc:  # pool exhausted or SHM unavailable: plain bytes still work
             self.counters["shm_unavailable"] += 1
             log.debug("shared memory unavailable (%s); sending bytes", exc)

@@ -120,7 +120,7 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
         fit = _fit_in_crop(mono, crop, box, sclera, config, prev, previous_confidence)
     if fit.found:
         fit = replace(fit, confidence=fit.confidence * detection_agreement(box_score, config))
-        if fit.confidence < config.min_confidence:
+        if fit.confidence < config.min_confidence:  # the one gate, on the confidence with every factor in
             fit = replace(fit, found=False, reason="low_confidence")  # lost rather than wrong
     centre = None if sclera_box is None else ((sclera_box[0] + sclera_box[2]) / 2.0,
                                               (sclera_box[1] + sclera_box[3]) / 2.0)
@@ -376,8 +376,6 @@ def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg
         # it away is its size against the eye opening, or the larger boundary around it (the limbus)
         fit = replace(fit, confidence=fit.confidence * eye_size_agreement(fit.ellipse, sclera, cfg)
                       * (1.0 - pupil_likeness(mono, fit.ellipse, prior.lid_band, cfg)))
-    if fit.found and fit.confidence < cfg.min_confidence:
-        return replace(fit, found=False, reason="low_confidence")  # lost rather than wrong
     return fit
 
 
