@@ -278,7 +278,11 @@ def percentile(values: Sequence[float], q: float) -> float | None:
 VIEW_HELP = ("as-is; mono (grey, delivered as mono8); red (the red channel as mono8: the visible band nearest to NIR, "
              "where irises brighten and the sclera's contrast weakens); enlarge=K (K x the pixels, 1 < K <= 8: the "
              "softer limbus a higher-resolution camera sees); close=F (photos: a 640x480 close-up in which the "
-             "iris spans F of the height, 0 < F <= 0.95)")
+             "iris spans F of the height, 0 < F <= 0.95); mirror (left and right swapped: the other eye, instruments "
+             "from the other side); turn (rotated 180 degrees: the surgeon at the other side of the head)")
+
+
+PLAIN_VIEWS = ("as-is", "mono", "red", "mirror", "turn")  # the views that take no value
 
 
 @dataclass(frozen=True)
@@ -291,7 +295,7 @@ class View:
 
     @property
     def name(self) -> str:
-        return self.kind if self.kind in ("as-is", "mono", "red") else f"{self.kind}={self.value:g}"
+        return self.kind if self.kind in PLAIN_VIEWS else f"{self.kind}={self.value:g}"
 
     @property
     def photos_only(self) -> bool:
@@ -305,6 +309,11 @@ class View:
                 return img, entry
             return (cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if self.kind == "mono" else
                     np.ascontiguousarray(img[:, :, 2])), entry
+        if self.kind in ("mirror", "turn"):
+            h, w = img.shape[:2]
+            flip = 1 if self.kind == "mirror" else -1  # cv2.flip: 1 about the vertical axis, -1 both axes
+            m = np.array([[-1.0, 0.0, w - 1.0], [0.0, 1.0 if flip == 1 else -1.0, 0.0 if flip == 1 else h - 1.0]])
+            return np.ascontiguousarray(cv2.flip(img, flip)), _mapped(entry, m, 1.0)
         if self.kind == "enlarge":
             s = self.value
             out = cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_CUBIC)
@@ -321,15 +330,19 @@ class View:
 
 
 def _mapped(entry: Entry, m: np.ndarray, s: float) -> Entry:
-    """``entry`` through the similarity ``m`` (2x3, scale ``s``, no rotation)."""
+    """``entry`` through ``m`` (2x3: a scale ``s`` on each axis, either axis possibly flipped, no rotation)."""
     def pt(x: float, y: float) -> tuple[float, float]:
         return float(m[0, 0] * x + m[0, 2]), float(m[1, 1] * y + m[1, 2])
 
     def box(b: tuple[float, float, float, float] | None) -> tuple[float, float, float, float] | None:
-        return None if b is None else (*pt(b[0], b[1]), *pt(b[2], b[3]))
+        if b is None:
+            return None
+        (x0, y0), (x1, y1) = pt(b[0], b[1]), pt(b[2], b[3])
+        return min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1)
 
     e = entry.limbus
-    lim = None if e is None else Ellipse(*pt(e.cx, e.cy), e.a * s, e.b * s, e.angle_deg)
+    angle = 0.0 if e is None else (e.angle_deg if m[0, 0] * m[1, 1] > 0 else -e.angle_deg)
+    lim = None if e is None else Ellipse(*pt(e.cx, e.cy), e.a * s, e.b * s, angle)
     return replace(entry, limbus=lim, iris_box=box(entry.iris_box), eye_box=box(entry.eye_box),
                    uncertainty_px=entry.uncertainty_px * s)
 
@@ -337,7 +350,7 @@ def _mapped(entry: Entry, m: np.ndarray, s: float) -> Entry:
 def parse_view(text: str) -> View:
     """``--view`` text (see ``VIEW_HELP``); BadInput naming what is wrong."""
     kind, _, value = text.partition("=")
-    if kind in ("as-is", "mono", "red"):
+    if kind in PLAIN_VIEWS:
         if value:
             raise BadInput(f"--view {text}: {kind} takes no value")
         return View(kind)

@@ -16,6 +16,7 @@ from schemas import Box, Crop, Header, IrisFit, Regions
 from services.common.geometry import Ellipse
 from services.fit.config import FitConfig
 from services.fit.core import (
+    annulus_darkness,
     box_agreement,
     detection_agreement,
     ellipse_points,
@@ -69,6 +70,40 @@ def test_box_agreement_is_one_within_the_box_error_and_falls_for_a_smaller_fit()
     assert small < 0.2
     lid = box_agreement(Ellipse(150, 120, 50, 50, 0), (100.0, 90.0, 200.0, 150.0), CFG)  # lids clip the box
     assert lid == pytest.approx(1.0)
+
+
+def test_a_box_around_part_of_a_real_iris_gives_the_limbus_not_a_boundary_inside_it() -> None:
+    """A detector's box around an eye it has not seen is often too small and off to one side (the real validation
+    photos: median width 0.91 of the iris'); the fit in it takes a boundary inside the limbus, which fits that box
+    better. The fit in the box grown by ``box_grow`` finds the larger boundary around it, with iris between."""
+    ann = load_annotations(REAL / "photos.json")
+    counts = {}
+    for grow in (1.0, CFG.box_grow):
+        cfg = msgspec.structs.replace(CFG, box_grow=grow)
+        found = 0
+        for e in ann.entries:
+            if e.split != "train" or e.limbus is None or e.iris_box is None:
+                continue
+            img = read_image(ann.resolve(e.image))
+            b = e.iris_box
+            w, h = b[2] - b[0], b[3] - b[1]
+            cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+            for dx in (-0.12, 0.12):  # 0.8 of the iris box, 0.12 of its width to one side
+                box = (cx + (dx - 0.4) * w, cy - 0.4 * h, cx + (dx + 0.4) * w, cy + 0.4 * h)
+                f = fit_iris(img, (0, 0), box, e.eye_box, cfg)
+                found += f.found and f.ellipse is not None and is_found(f.ellipse, e.limbus)
+        counts[grow] = found
+    assert counts[CFG.box_grow] >= 28, counts  # of 40 (23 without the grown box)
+    assert counts[CFG.box_grow] >= counts[1.0] + 4, counts
+
+
+def test_annulus_darkness_tells_iris_from_sclera_between_two_boundaries() -> None:
+    mono = cv2.cvtColor(eye_image(), cv2.COLOR_BGR2GRAY)
+    t = truth()
+    inside = Ellipse(t.cx + 8, t.cy, 38.0, 38.0, 0.0)  # a boundary in the iris, touching the limbus on one side
+    assert annulus_darkness(mono, inside, t) > 0.7  # iris between it and the limbus
+    assert annulus_darkness(mono, t, Ellipse(t.cx, t.cy, 65.0, 65.0, 0.0)) < 0.1  # sclera between
+    assert annulus_darkness(mono, t, t) == 0.0  # nothing between
 
 
 def test_limbus_search_finds_the_limbus_from_an_offset_box() -> None:

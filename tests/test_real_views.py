@@ -14,7 +14,7 @@ import pytest
 
 from irisnav.evalreal import evaluate_real
 from irisnav.evaluate import main
-from irisnav.realdata import Entry, View, parse_view
+from irisnav.realdata import Entry, View, ellipse_mask, parse_view
 from services.common.errors import BadInput
 from services.common.geometry import Ellipse
 
@@ -58,6 +58,23 @@ def test_scaled_views_move_the_annotation_with_the_pixels(text: str) -> None:
         assert (lim.cx, lim.cy) == pytest.approx((320.0, 240.0))
     else:
         assert out.shape[:2] == (round(120 * s), round(160 * s))
+
+
+@pytest.mark.parametrize("text", ["mirror", "turn"])
+def test_flipped_views_move_the_annotation_with_the_pixels(text: str) -> None:
+    """The tilted disc, mirrored or turned, lies where its mapped ellipse says (its tilt mirrored too); the boxes
+    stay ordered (x0 < x1) and hold the same pixels."""
+    img, entry = _eye()
+    out, moved = parse_view(text).apply(img, entry)
+    assert out.shape == img.shape and moved.limbus is not None
+    grey = cv2.cvtColor(out, cv2.COLOR_BGR2GRAY) < 130
+    drawn = ellipse_mask(moved.limbus, grey.shape) > 0
+    assert (grey & drawn).sum() / (grey | drawn).sum() > 0.95
+    assert moved.limbus.angle_deg % 180 == pytest.approx((-30.0 if text == "mirror" else 30.0) % 180)
+    for before, after in ((entry.iris_box, moved.iris_box), (entry.eye_box, moved.eye_box)):
+        assert before is not None and after is not None and after[0] < after[2] and after[1] < after[3]
+        assert after[2] - after[0] == pytest.approx(before[2] - before[0])
+        assert after[0] == pytest.approx(159 - before[2])
 
 
 def test_mono_views_are_single_channel_and_keep_the_annotation() -> None:

@@ -171,6 +171,16 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     box_score_range: tuple[float, float] = (0.15, 0.4)
     """the detector's score of the iris box that costs all of the confidence / nothing (see
     ``core.detection_agreement``; low == high turns it off)"""
+    box_grow: float = 1.3
+    """a still frame's (or a new track's) fit is tried again in the detector's box grown by this about its centre,
+    and that fit is taken if it is a larger boundary around the first (``core._larger_limbus``; 1 = off)"""
+    box_grow_keep: float = 0.7
+    """... and at least this share of the first fit's confidence"""
+    box_grow_min_ratio: float = 1.1
+    """... and its mean radius at least this times the first fit's"""
+    box_grow_darkness: float = 0.5
+    """... and what lies between the two at least this dark (``core.annulus_darkness``: 1 as dark as the iris inside
+    the first, 0 as bright as what is outside the second)"""
     min_inliers: int = 16
     min_inlier_fraction: float = 0.2
     """least (whiteness-weighted) inlier support as a fraction of the rays"""

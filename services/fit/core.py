@@ -110,14 +110,9 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
                                               sclera_box[2] - ox, sclera_box[3] - oy)
     prev = None if previous is None else Ellipse(previous.cx - ox, previous.cy - oy, previous.a, previous.b,
                                                  previous.angle_deg)
-    radius = max(box[2] - box[0], box[3] - box[1]) / 2.0
-    scale = config.max_working_radius_px / radius if config.max_working_radius_px > 0 else 1.0
-    if scale < 1.0:
-        # a large iris (a close-up, a surgical microscope) is fitted at a working scale: the refinement's
-        # pixel-sized settings (blur, contrast span, sample step) suit irises of up to this radius
-        fit = _fit_scaled(mono, crop, box, sclera, config, prev, scale, previous_confidence)
-    else:
-        fit = _fit_in_crop(mono, crop, box, sclera, config, prev, previous_confidence)
+    fit = _fit_box(mono, crop, box, sclera, config, prev, previous_confidence)
+    if config.box_grow > 1.0:
+        fit = _larger_limbus(fit, mono, crop, box, sclera, config, prev, previous_confidence)
     if fit.found:
         fit = replace(fit, confidence=fit.confidence * detection_agreement(box_score, config))
         if fit.confidence < config.min_confidence:  # the one gate, on the confidence with every factor in
@@ -129,8 +124,76 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
                    sclera_center=centre)
 
 
+def _fit_box(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig,
+             previous: Ellipse | None, previous_confidence: float, track_only: bool = False) -> FitResult:
+    """The fit in ``box`` (crop pixels), at a working scale if the box is large; ``track_only``: from ``previous``
+    alone (no other starts)."""
+    radius = max(box[2] - box[0], box[3] - box[1]) / 2.0
+    scale = cfg.max_working_radius_px / radius if cfg.max_working_radius_px > 0 else 1.0
+    if scale < 1.0:
+        # a large iris (a close-up, a surgical microscope) is fitted at a working scale: the refinement's
+        # pixel-sized settings (blur, contrast span, sample step) suit irises of up to this radius
+        return _fit_scaled(mono, crop, box, sclera, cfg, previous, scale, previous_confidence, track_only)
+    return _fit_in_crop(mono, crop, box, sclera, cfg, previous, previous_confidence, track_only)
+
+
+def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None,
+                   cfg: FitConfig, previous: Ellipse | None, previous_confidence: float) -> FitResult:
+    """The fit in ``box`` grown by ``box_grow`` about its centre, when it finds a larger boundary around ``fit``
+    about as well supported (``box_grow_keep`` x its confidence): the limbus is the outermost iris edge.
+
+    A detector's box around an eye it has not seen is often too small -- a part of the iris beside a highlight,
+    the pupil and the iris around it -- and the fit in it takes a boundary inside the limbus (one side on the
+    limbus, the other in the iris), which agrees with that box better than the limbus does."""
+    if not fit.found or fit.ellipse is None:
+        return fit
+    e = fit.ellipse
+    re = (e.a + e.b) / 2.0
+    if previous is not None and (previous.a + previous.b) / 2.0 < cfg.box_grow_min_ratio * re:
+        return fit  # the track is no larger boundary: its fit in the grown box is the first fit again
+    cx, cy = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
+    hw, hh = cfg.box_grow * (box[2] - box[0]) / 2.0, cfg.box_grow * (box[3] - box[1]) / 2.0
+    h, w = mono.shape[:2]
+    grown = (max(cx - hw, 0.0), max(cy - hh, 0.0), min(cx + hw, w - 1.0), min(cy + hh, h - 1.0))
+    # with a track, only its start: the track is the larger boundary if it was taken a frame ago, and otherwise the
+    # fit in the grown box would search all over again on every frame of a video
+    alt = _fit_box(mono, crop, grown, sclera, cfg, previous, previous_confidence, track_only=previous is not None)
+    if not alt.found or alt.ellipse is None or alt.confidence < cfg.box_grow_keep * fit.confidence:
+        return fit
+    g = alt.ellipse
+    rg = (g.a + g.b) / 2.0
+    if rg < cfg.box_grow_min_ratio * re or math.hypot(g.cx - e.cx, g.cy - e.cy) > rg - re + 0.2 * rg:
+        return fit  # the same boundary, a smaller one, or one beside it rather than around it
+    if annulus_darkness(mono, e, g) < cfg.box_grow_darkness:
+        return fit  # what lies between them is not iris: the larger one runs over sclera, an instrument
+    return alt
+
+
+def annulus_darkness(mono: Image, inner: Ellipse, outer: Ellipse) -> float:
+    """Where the image between ``inner`` and ``outer`` (crop px) lies between the iris just inside ``inner`` (0.75-0.95
+    of it) and what is just outside ``outer`` (1.05-1.25 of it), by medians: 1 as dark as that iris, 0 as bright as
+    that outside (below 0 brighter still; 0 if either is empty). Between a boundary inside the iris and the limbus
+    there is iris; between the limbus and a larger boundary, sclera, an instrument or a drape."""
+    def mask(e: Ellipse, f: float) -> NDArray[np.uint8]:
+        m = np.zeros(mono.shape[:2], np.uint8)
+        cv2.ellipse(m, ((e.cx, e.cy), (2 * f * e.a, 2 * f * e.b), e.angle_deg), 255, -1)
+        return m
+
+    def median(m: NDArray[np.bool_]) -> float:
+        return float(np.median(mono[m])) if m.any() else math.nan
+
+    o1 = mask(outer, 1.0) > 0
+    iris = median((mask(inner, 0.95) > 0) & (mask(inner, 0.75) == 0))
+    between = median(o1 & (mask(inner, 1.0) == 0))
+    outside = median((mask(outer, 1.25) > 0) & ~o1)
+    if not all(math.isfinite(v) for v in (iris, between, outside)) or outside - iris <= 0:
+        return 0.0
+    return (outside - between) / (outside - iris)
+
+
 def _fit_scaled(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig,
-                previous: Ellipse | None, scale: float, previous_confidence: float = 0.0) -> FitResult:
+                previous: Ellipse | None, scale: float, previous_confidence: float = 0.0,
+                track_only: bool = False) -> FitResult:
     """The fit on the crop resized by ``scale`` (< 1), its ellipse mapped back to crop pixels (pixel centres at
     integers in both: x_small = (x + 0.5) * scale - 0.5)."""
     h, w = mono.shape[:2]
@@ -147,7 +210,7 @@ def _fit_scaled(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg:
     prev = None if previous is None else Ellipse((previous.cx + 0.5) * sx - 0.5, (previous.cy + 0.5) * sy - 0.5,
                                                  previous.a * sx, previous.b * sy, previous.angle_deg)
     fit = _fit_in_crop(small_mono, small_crop, down_box(box), None if sclera is None else down_box(sclera), cfg, prev,
-                       previous_confidence)
+                       previous_confidence, track_only)
     e = fit.ellipse
     if e is None:
         return fit
@@ -355,7 +418,8 @@ class _Candidate:
 
 
 def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig,
-                 previous: Ellipse | None = None, previous_confidence: float = 0.0) -> FitResult:
+                 previous: Ellipse | None = None, previous_confidence: float = 0.0,
+                 track_only: bool = False) -> FitResult:
     """The fit in crop pixels (sclera centre not set)."""
     radius = max(box[2] - box[0], box[3] - box[1]) / 2.0
     sx0, sy0, sx1, sy1 = _grow(box, cfg.search_frac + 0.2, mono.shape)
@@ -365,11 +429,11 @@ def _fit_in_crop(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg
     bgr = crop[sy0:sy1, sx0:sx1] if crop.ndim == 3 and crop.shape[2] == 3 and cfg.whiteness_weight else None
     patch = _Patch(img, bgr, sx0, sy0)
     prior = _Prior.from_boxes(box, sclera, radius, cfg)
-    fit = _fit_with(prior, mono, patch, box, radius, cfg, previous, previous_confidence)
+    fit = _fit_with(prior, mono, patch, box, radius, cfg, previous, previous_confidence, track_only)
     if not fit.found and (prior.eye is not None or prior.lid_band is not None):
         # the sclera box may be wrong; a fit that disagrees with it (its centre, its lid band) is worth half as much
         retry = _fit_with(replace(prior, eye=None, lid_band=None), mono, patch, box, radius, cfg, previous,
-                          previous_confidence)
+                          previous_confidence, track_only)
         fit = replace(retry, confidence=0.5 * retry.confidence) if retry.found else fit
     if fit.found and fit.ellipse is not None:
         # a pupil boxed as the iris (a dark iris, a dilated pupil) fills its box and is well supported: what gives
@@ -454,7 +518,8 @@ def pupil_likeness(mono: Image, e: Ellipse, band: tuple[float, float] | None, cf
 
 
 def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: float, cfg: FitConfig,
-              previous: Ellipse | None = None, previous_confidence: float = 0.0) -> FitResult:
+              previous: Ellipse | None = None, previous_confidence: float = 0.0,
+              track_only: bool = False) -> FitResult:
     threshold = max(cfg.inlier_threshold_px, cfg.inlier_threshold_frac * radius)
 
     # the track's start draws its own random numbers: the other starts' fits do not depend on whether it ran
@@ -466,6 +531,8 @@ def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: flo
         fit: the loop below stops at one) the limbus search's circle; a video's track comes first."""
         if previous is not None and not prior.rejection(previous, eye=False):
             yield previous
+        if track_only:
+            return
         coarse = _coarse_ellipse(mono, box, radius, prior, cfg, rng)
         if coarse is not None and not prior.rejection(coarse, eye=False):
             yield coarse
