@@ -3,6 +3,7 @@ few-step smoke train + ONNX export read back by the runtime (the only place test
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -10,7 +11,16 @@ import numpy as np
 import pytest
 import torch  # noqa: E402  (the [train] extra, installed in this project's venv)
 
-from irisnav.training.data import NO_AUGMENT, Augment, augment, batches, load_set, render_set, to_square
+from irisnav.training.data import (
+    NO_AUGMENT,
+    Augment,
+    augment,
+    batches,
+    load_set,
+    quarter_turns,
+    render_set,
+    to_square,
+)
 from irisnav.training.evaluate import average_precision, evaluate
 from services.detect.core import Detection, Detector
 
@@ -122,6 +132,31 @@ def test_augment_moves_boxes_with_the_pixels() -> None:
         assert b[0, 1:].tolist() == pytest.approx([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], abs=1.0)
     same, b = augment(img, boxes, rng, NO_AUGMENT)
     assert np.array_equal(same, img) and np.array_equal(b, boxes)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_quarter_turns_move_boxes_with_the_pixels(k: int) -> None:
+    img = np.zeros((96, 96, 3), np.uint8)
+    img[30:50, 40:70] = 255
+    out, b = quarter_turns(img, np.array([[1, 40, 30, 70, 50]], np.float32), k)
+    ys, xs = np.nonzero(out[:, :, 0] > 127)
+    assert b[0].tolist() == [1, xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+    assert (b[0, 3] - b[0, 1], b[0, 4] - b[0, 2]) == ((30, 20) if k == 2 else (20, 30))
+
+
+def test_augment_turns_a_share_of_the_images() -> None:
+    img = np.zeros((96, 96, 3), np.uint8)
+    img[30:50, 40:70] = 255
+    boxes = np.array([[0, 40, 30, 70, 50]], np.float32)
+    rng = np.random.default_rng(5)
+    aug = replace(NO_AUGMENT, turn=0.5)
+    tall = 0
+    for _ in range(200):
+        out, b = augment(img, boxes, rng, aug)
+        ys, xs = np.nonzero(out[:, :, 0] > 127)
+        assert b[0, 1:].tolist() == [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+        tall += bool(b[0, 4] - b[0, 2] > b[0, 3] - b[0, 1])
+    assert 40 < tall < 95  # a quarter or three-quarter turn: 2/3 of the turned half
 
 
 def test_render_set_writes_once_and_reuses(tmp_path: Path) -> None:

@@ -66,6 +66,9 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
                    help="start from this exported model's weights (same spec); batch norms stay frozen")
     p.add_argument("--real-annotations", type=Path, nargs="*", default=None,
                    help="annotation files whose checked 'train' entries are mixed into the training set")
+    p.add_argument("--turn", type=float, default=0.0,
+                   help="probability of turning a training image by a quarter, half or three-quarter turn "
+                        "(a microscope camera turned with the surgeon's side, an eye camera mounted upside down)")
     p.add_argument("--real-fraction", type=float, default=0.35,
                    help="fraction of the training set made from the real images (with --real-annotations)")
     p.add_argument("--scene-frames", type=int, default=8, help="frames of each named synthetic scene to check")
@@ -236,7 +239,9 @@ def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, ob
         log.info("started from %s (max difference to its ONNX %.1e)", args.init_from,
                  max_load_error(model, args.init_from, args.imgsz))
         cfg = replace(cfg, freeze_bn=True)
-    result = train(cfg, batches(data, args.batch, np.random.default_rng(args.seed), Augment()), model)
+    if not 0.0 <= args.turn <= 1.0:
+        raise SystemExit(f"--turn must be a probability in [0, 1], got {args.turn}")
+    result = train(cfg, batches(data, args.batch, np.random.default_rng(args.seed), Augment(turn=args.turn)), model)
     export_onnx(result.model, model_path, args.imgsz,
                 {"params": str(count_parameters(result.model)), "train_steps": str(result.steps)})
     torch.save({"spec": asdict(spec), "state_dict": result.model.state_dict()}, args.cache / "last_ema.pt")

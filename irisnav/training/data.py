@@ -143,6 +143,7 @@ class Augment:
     gain: float = 0.25  # per-channel colour gain +-
     gamma: tuple[float, float] = (0.6, 1.6)
     min_visible: float = 0.6  # drop a box cut by the border to less than this fraction of its area
+    turn: float = 0.0  # probability of a quarter, half or three-quarter turn (a camera mounted another way round)
 
 
 NO_AUGMENT = Augment(scale=(1.0, 1.0), shift=0.0, flip=0.0, gain=0.0, gamma=(1.0, 1.0))
@@ -172,7 +173,22 @@ def augment(img: NDArray[np.uint8], boxes: NDArray[np.float32], rng: np.random.G
         kept = (xs[:, 1] - xs[:, 0]) * (ys[:, 1] - ys[:, 0])
         b[:, 1], b[:, 3], b[:, 2], b[:, 4] = xs[:, 0], xs[:, 1], ys[:, 0], ys[:, 1]
         b = b[(kept >= aug.min_visible * np.maximum(area, 1e-9)) & (kept > 4.0)]
+    if aug.turn > 0.0 and rng.random() < aug.turn:
+        out, b = quarter_turns(out, b, int(rng.integers(1, 4)))
     return _recolour(out, rng, aug), b
+
+
+def quarter_turns(img: NDArray[np.uint8], boxes: NDArray[np.float32], k: int) -> tuple[NDArray[np.uint8],
+                                                                                      NDArray[np.float32]]:
+    """``img`` (square) turned ``k`` quarter turns counter-clockwise on screen (``np.rot90``) and its K x 5 boxes
+    with it: axis-aligned boxes stay exact (a microscope's camera turned with the surgeon's side, an eye camera
+    mounted upside down)."""
+    size = img.shape[0]
+    b = boxes.copy()
+    for _ in range(k % 4):  # one turn: (x, y) -> (y, size - x)
+        x0, y0, x1, y1 = b[:, 1].copy(), b[:, 2].copy(), b[:, 3].copy(), b[:, 4].copy()
+        b[:, 1], b[:, 2], b[:, 3], b[:, 4] = y0, size - x1, y1, size - x0
+    return np.ascontiguousarray(np.rot90(img, k)), b
 
 
 def _recolour(img: NDArray[np.uint8], rng: np.random.Generator, aug: Augment) -> NDArray[np.uint8]:
