@@ -279,10 +279,11 @@ VIEW_HELP = ("as-is; mono (grey, delivered as mono8); red (the red channel as mo
              "where irises brighten and the sclera's contrast weakens); enlarge=K (K x the pixels, 1 < K <= 8: the "
              "softer limbus a higher-resolution camera sees); close=F (photos: a 640x480 close-up in which the "
              "iris spans F of the height, 0 < F <= 0.95); mirror (left and right swapped: the other eye, instruments "
-             "from the other side); turn (rotated 180 degrees: the surgeon at the other side of the head)")
+             "from the other side); turn (rotated 180 degrees: the surgeon at the other side of the head); quarter "
+             "(rotated 90 degrees clockwise: a temporal rather than a superior approach, an eye camera on its side)")
 
 
-PLAIN_VIEWS = ("as-is", "mono", "red", "mirror", "turn")  # the views that take no value
+PLAIN_VIEWS = ("as-is", "mono", "red", "mirror", "turn", "quarter")  # the views that take no value
 
 
 @dataclass(frozen=True)
@@ -314,6 +315,10 @@ class View:
             flip = 1 if self.kind == "mirror" else -1  # cv2.flip: 1 about the vertical axis, -1 both axes
             m = np.array([[-1.0, 0.0, w - 1.0], [0.0, 1.0 if flip == 1 else -1.0, 0.0 if flip == 1 else h - 1.0]])
             return np.ascontiguousarray(cv2.flip(img, flip)), _mapped(entry, m, 1.0)
+        if self.kind == "quarter":  # clockwise on screen: pixel (x, y) -> (h - 1 - y, x)
+            h = img.shape[0]
+            m = np.array([[0.0, -1.0, h - 1.0], [1.0, 0.0, 0.0]])
+            return np.ascontiguousarray(cv2.rotate(img, cv2.ROTATE_90_CLOCKWISE)), _mapped(entry, m, 1.0)
         if self.kind == "enlarge":
             s = self.value
             out = cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_CUBIC)
@@ -330,9 +335,9 @@ class View:
 
 
 def _mapped(entry: Entry, m: np.ndarray, s: float) -> Entry:
-    """``entry`` through ``m`` (2x3: a scale ``s`` on each axis, either axis possibly flipped, no rotation)."""
+    """``entry`` through the similarity ``m`` (2x3, scale ``s``; turns by quarters and flips keep boxes exact)."""
     def pt(x: float, y: float) -> tuple[float, float]:
-        return float(m[0, 0] * x + m[0, 2]), float(m[1, 1] * y + m[1, 2])
+        return float(m[0, 0] * x + m[0, 1] * y + m[0, 2]), float(m[1, 0] * x + m[1, 1] * y + m[1, 2])
 
     def box(b: tuple[float, float, float, float] | None) -> tuple[float, float, float, float] | None:
         if b is None:
@@ -341,8 +346,11 @@ def _mapped(entry: Entry, m: np.ndarray, s: float) -> Entry:
         return min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1)
 
     e = entry.limbus
-    angle = 0.0 if e is None else (e.angle_deg if m[0, 0] * m[1, 1] > 0 else -e.angle_deg)
-    lim = None if e is None else Ellipse(*pt(e.cx, e.cy), e.a * s, e.b * s, angle)
+    lim = None
+    if e is not None:  # the major axis' direction through the linear part
+        t = math.radians(e.angle_deg)
+        ux, uy = m[0, 0] * math.cos(t) + m[0, 1] * math.sin(t), m[1, 0] * math.cos(t) + m[1, 1] * math.sin(t)
+        lim = Ellipse(*pt(e.cx, e.cy), e.a * s, e.b * s, math.degrees(math.atan2(uy, ux)) % 180.0)
     return replace(entry, limbus=lim, iris_box=box(entry.iris_box), eye_box=box(entry.eye_box),
                    uncertainty_px=entry.uncertainty_px * s)
 

@@ -23,6 +23,7 @@ from services.fit.core import (
     fit_iris,
     limbus_search,
     straight_edges,
+    transposed,
 )
 from services.fit.node import FitNode
 
@@ -95,6 +96,25 @@ def test_a_box_around_part_of_a_real_iris_gives_the_limbus_not_a_boundary_inside
         counts[grow] = found
     assert counts[CFG.box_grow] >= 28, counts  # of 40 (23 without the grown box)
     assert counts[CFG.box_grow] >= counts[1.0] + 4, counts
+
+
+def test_an_eye_opening_taller_than_wide_is_fitted_as_the_upright_eye_transposed() -> None:
+    """A camera on its side (a temporal approach, an eye camera mounted turned): the lids are left and right of the
+    iris. The fit runs on the crop transposed, so it gives exactly the upright eye's fit, transposed; without that
+    the lid band, the lateral sectors and the box agreement expect lids where there are none. (Exactly up to
+    RANSAC's draws: the rays run the other way round in a mirrored image.)"""
+    img = eye_image(lids=True)
+    box, eye = (108.0, 68.0, 212.0, 172.0), (40.0, 85.0, 280.0, 160.0)
+    upright = fit_iris(img, (0, 0), box, eye, CFG)
+    assert upright.found and upright.ellipse is not None and is_found(upright.ellipse, truth())
+    side = fit_iris(np.ascontiguousarray(np.swapaxes(img, 0, 1)), (0, 0), (box[1], box[0], box[3], box[2]),
+                    (eye[1], eye[0], eye[3], eye[2]), CFG)
+    assert side.found and side.ellipse is not None
+    assert side.confidence == pytest.approx(upright.confidence, rel=0.02)
+    t = transposed(upright.ellipse)
+    assert (side.ellipse.cx, side.ellipse.cy, side.ellipse.a, side.ellipse.b) == pytest.approx((t.cx, t.cy, t.a, t.b),
+                                                                                               abs=0.1)
+    assert side.sclera_center == pytest.approx(((eye[1] + eye[3]) / 2, (eye[0] + eye[2]) / 2))
 
 
 def test_annulus_darkness_tells_iris_from_sclera_between_two_boundaries() -> None:

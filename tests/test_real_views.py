@@ -60,21 +60,24 @@ def test_scaled_views_move_the_annotation_with_the_pixels(text: str) -> None:
         assert out.shape[:2] == (round(120 * s), round(160 * s))
 
 
-@pytest.mark.parametrize("text", ["mirror", "turn"])
-def test_flipped_views_move_the_annotation_with_the_pixels(text: str) -> None:
-    """The tilted disc, mirrored or turned, lies where its mapped ellipse says (its tilt mirrored too); the boxes
-    stay ordered (x0 < x1) and hold the same pixels."""
+@pytest.mark.parametrize("text,angle", [("mirror", -30.0), ("turn", 30.0), ("quarter", 120.0)])
+def test_flipped_and_turned_views_move_the_annotation_with_the_pixels(text: str, angle: float) -> None:
+    """The tilted disc, mirrored or turned, lies where its mapped ellipse says (its tilt mirrored or turned too);
+    the boxes stay ordered (x0 < x1) and hold the same pixels."""
     img, entry = _eye()
     out, moved = parse_view(text).apply(img, entry)
-    assert out.shape == img.shape and moved.limbus is not None
+    assert out.shape == (img.shape if text != "quarter" else (160, 120, 3)) and moved.limbus is not None
     grey = cv2.cvtColor(out, cv2.COLOR_BGR2GRAY) < 130
     drawn = ellipse_mask(moved.limbus, grey.shape) > 0
     assert (grey & drawn).sum() / (grey | drawn).sum() > 0.95
-    assert moved.limbus.angle_deg % 180 == pytest.approx((-30.0 if text == "mirror" else 30.0) % 180)
+    assert moved.limbus.angle_deg % 180 == pytest.approx(angle % 180)
     for before, after in ((entry.iris_box, moved.iris_box), (entry.eye_box, moved.eye_box)):
         assert before is not None and after is not None and after[0] < after[2] and after[1] < after[3]
-        assert after[2] - after[0] == pytest.approx(before[2] - before[0])
-        assert after[0] == pytest.approx(159 - before[2])
+        if text == "quarter":  # (x, y) -> (119 - y, x)
+            assert after == pytest.approx((119 - before[3], before[0], 119 - before[1], before[2]))
+        else:
+            assert after[2] - after[0] == pytest.approx(before[2] - before[0])
+            assert after[0] == pytest.approx(159 - before[2])
 
 
 def test_mono_views_are_single_channel_and_keep_the_annotation() -> None:

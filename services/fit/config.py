@@ -171,6 +171,9 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     box_score_range: tuple[float, float] = (0.15, 0.4)
     """the detector's score of the iris box that costs all of the confidence / nothing (see
     ``core.detection_agreement``; low == high turns it off)"""
+    upright_ratio: float = 1.15
+    """an eye opening (the sclera box) more than this times taller than wide has its lids left and right (a camera on
+    its side, a temporal approach): the fit runs on the crop transposed, as if the eye were upright (0 = never)"""
     box_grow: float = 1.3
     """a still frame's (or a new track's) fit is tried again in the detector's box grown by this about its centre,
     and that fit is taken if it is a larger boundary around the first (``core._larger_limbus``; 1 = off)"""

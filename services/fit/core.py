@@ -110,9 +110,20 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
                                               sclera_box[2] - ox, sclera_box[3] - oy)
     prev = None if previous is None else Ellipse(previous.cx - ox, previous.cy - oy, previous.a, previous.b,
                                                  previous.angle_deg)
+    turned = sclera is not None and config.upright_ratio > 0 and (
+        sclera[3] - sclera[1] > config.upright_ratio * (sclera[2] - sclera[0]))
+    if turned:
+        # an eye opening taller than wide (a camera on its side, a temporal approach): the fit's lid band, lateral
+        # sectors and box agreement expect lids above and below, so it runs on the crop transposed (x <-> y)
+        assert sclera is not None
+        mono, crop = np.ascontiguousarray(mono.T), np.ascontiguousarray(np.swapaxes(crop, 0, 1))
+        box, sclera = _transposed_box(box), _transposed_box(sclera)
+        prev = None if prev is None else transposed(prev)
     fit = _fit_box(mono, crop, box, sclera, config, prev, previous_confidence)
     if config.box_grow > 1.0:
         fit = _larger_limbus(fit, mono, crop, box, sclera, config, prev, previous_confidence)
+    if turned and fit.ellipse is not None:
+        fit = replace(fit, ellipse=transposed(fit.ellipse))
     if fit.found:
         fit = replace(fit, confidence=fit.confidence * detection_agreement(box_score, config))
         if fit.confidence < config.min_confidence:  # the one gate, on the confidence with every factor in
@@ -122,6 +133,15 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
     e = fit.ellipse
     return replace(fit, ellipse=None if e is None else Ellipse(e.cx + ox, e.cy + oy, e.a, e.b, e.angle_deg),
                    sclera_center=centre)
+
+
+def transposed(e: Ellipse) -> Ellipse:
+    """``e`` in the image transposed (x <-> y: a mirror about the diagonal)."""
+    return normalize_ellipse(e.cy, e.cx, e.a, e.b, 90.0 - e.angle_deg)
+
+
+def _transposed_box(b: BoxPx) -> BoxPx:
+    return b[1], b[0], b[3], b[2]
 
 
 def _fit_box(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: FitConfig,
