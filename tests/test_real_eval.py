@@ -35,6 +35,13 @@ def surgery() -> dict[str, Any]:
     return evaluate_real(REAL / "surgery.json", None, ["val"], progress=False)
 
 
+@pytest.fixture(scope="module")
+def surgery_quarter() -> dict[str, Any]:
+    """The operation seen turned a quarter (a temporal rather than a superior approach): lids and drapes left and
+    right of the iris."""
+    return evaluate_real(REAL / "surgery.json", None, ["val"], progress=False, view=View("quarter"))
+
+
 def test_real_photos_validation_floors(photos: dict[str, Any]) -> None:
     assert photos["images"] == 16
     assert photos["found_rate"] >= FLOORS["photos"]["found_rate"], photos
@@ -59,6 +66,13 @@ def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
     assert jitter["median"] is not None and jitter["median"] <= FLOORS["surgery"]["jitter_median_px"], jitter
 
 
+def test_real_surgery_turned_a_quarter_validation_floors(surgery_quarter: dict[str, Any]) -> None:
+    val = surgery_quarter["surgery-cataract/val@quarter"]
+    assert val["images"] == 26
+    assert val["found_rate"] >= FLOORS["surgery_quarter"]["found_rate"], val
+    assert val["precision"] >= FLOORS["surgery_quarter"]["precision"], val
+
+
 #: measured (this model, these settings): photos val found 0.688, precision 0.846, centre error median 1.44 px;
 #: surgery val found 1.000, precision 1.000, centre error median 4.8 px, sequence jitter median 0.55 px (before a
 #: straight run's stray edges were left out of its line: 0.962 / 1.000 / 4.1 px / 0.52 px, and on the training
@@ -72,8 +86,13 @@ def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
 #: on "james": the fit loses most of those now rather than track them, but cannot find the limbus outside a crop
 #: cut to the pupil). The photos as a mono8 camera delivers them (``--view mono``): found 0.625, precision 0.667,
 #: 2.25 px (colour's fit channel no longer picks the iris out: two fits more on a too-small box, tracked wrong).
+#: Since the fit tries the detector's box grown 1.3 times (a larger boundary around its fit, iris between): photos
+#: 0.750 / 0.923 / 1.44 px, mono 0.688 / 0.733 / 2.11 px. Turned a quarter (``--view quarter``) the surgery block is
+#: found 0.692 with precision 1.000 since an eye opening taller than wide is fitted transposed (0.385 / 0.385
+#: before: the lid band and the lateral sectors expected lids above and below).
 FLOORS: dict[str, dict[str, float]] = {
-    "photos": {"found_rate": 0.62, "precision": 0.76, "centre_err_median_px": 1.6},
-    "photos_mono": {"found_rate": 0.56, "precision": 0.6, "centre_err_median_px": 2.6},
+    "photos": {"found_rate": 0.68, "precision": 0.84, "centre_err_median_px": 1.6},
+    "photos_mono": {"found_rate": 0.62, "precision": 0.66, "centre_err_median_px": 2.6},
     "surgery": {"found_rate": 0.92, "precision": 0.96, "centre_err_median_px": 7.0, "jitter_median_px": 0.65},
+    "surgery_quarter": {"found_rate": 0.6, "precision": 0.9},
 }
