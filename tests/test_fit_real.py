@@ -105,10 +105,11 @@ def test_an_eye_opening_taller_than_wide_is_fitted_as_the_upright_eye_transposed
     RANSAC's draws: the rays run the other way round in a mirrored image.)"""
     img = eye_image(lids=True)
     box, eye = (108.0, 68.0, 212.0, 172.0), (40.0, 85.0, 280.0, 160.0)
-    upright = fit_iris(img, (0, 0), box, eye, CFG)
+    cfg = msgspec.structs.replace(CFG, upright_ratio=1.15)  # a camera set up as seeing the eye on its side
+    upright = fit_iris(img, (0, 0), box, eye, cfg)
     assert upright.found and upright.ellipse is not None and is_found(upright.ellipse, truth())
     side = fit_iris(np.ascontiguousarray(np.swapaxes(img, 0, 1)), (0, 0), (box[1], box[0], box[3], box[2]),
-                    (eye[1], eye[0], eye[3], eye[2]), CFG)
+                    (eye[1], eye[0], eye[3], eye[2]), cfg)
     assert side.found and side.ellipse is not None
     assert side.confidence == pytest.approx(upright.confidence, rel=0.02)
     t = transposed(upright.ellipse)

@@ -12,6 +12,7 @@ import pytest
 
 from irisnav.evalreal import evaluate_real
 from irisnav.realdata import View
+from services.fit.config import FitConfig
 
 REAL = Path(__file__).parent / "data" / "real"
 
@@ -38,8 +39,9 @@ def surgery() -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def surgery_quarter() -> dict[str, Any]:
     """The operation seen turned a quarter (a temporal rather than a superior approach): lids and drapes left and
-    right of the iris."""
-    return evaluate_real(REAL / "surgery.json", None, ["val"], progress=False, view=View("quarter"))
+    right of the iris, with the fit set up for such a camera (``upright_ratio``)."""
+    return evaluate_real(REAL / "surgery.json", None, ["val"], progress=False, view=View("quarter"),
+                         fit_config=FitConfig(upright_ratio=1.15))
 
 
 def test_real_photos_validation_floors(photos: dict[str, Any]) -> None:
@@ -88,8 +90,9 @@ def test_real_surgery_turned_a_quarter_validation_floors(surgery_quarter: dict[s
 #: 2.25 px (colour's fit channel no longer picks the iris out: two fits more on a too-small box, tracked wrong).
 #: Since the fit tries the detector's box grown 1.3 times (a larger boundary around its fit, iris between): photos
 #: 0.750 / 0.923 / 1.44 px, mono 0.688 / 0.733 / 2.11 px. Turned a quarter (``--view quarter``) the surgery block is
-#: found 0.692 with precision 1.000 since an eye opening taller than wide is fitted transposed (0.385 / 0.385
-#: before: the lid band and the lateral sectors expected lids above and below).
+#: found 0.692 with precision 1.000 with the fit set up for a camera on its side (``upright_ratio`` 1.15: an eye
+#: opening taller than wide is fitted transposed); 0.385 / 0.385 without (the lid band and the lateral sectors
+#: expect lids above and below).
 FLOORS: dict[str, dict[str, float]] = {
     "photos": {"found_rate": 0.68, "precision": 0.84, "centre_err_median_px": 1.6},
     "photos_mono": {"found_rate": 0.62, "precision": 0.66, "centre_err_median_px": 2.6},

@@ -171,16 +171,20 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     box_score_range: tuple[float, float] = (0.15, 0.4)
     """the detector's score of the iris box that costs all of the confidence / nothing (see
     ``core.detection_agreement``; low == high turns it off)"""
-    upright_ratio: float = 1.15
-    """an eye opening (the sclera box) more than this times taller than wide has its lids left and right (a camera on
-    its side, a temporal approach): the fit runs on the crop transposed, as if the eye were upright (0 = never)"""
+    upright_ratio: float = 0.0
+    """set it (1.15) for a camera that sees the eye on its side (a temporal approach under a microscope mounted for a
+    superior one, an eye camera mounted turned): an eye opening (the sclera box) more than this times taller than
+    wide then has its lids left and right, and the fit runs on the crop transposed, as if the eye were upright. Off
+    (0) by default: the detector's eye-region box of an upright eye seen close and head-on is at times taller than
+    wide (the closed loop's renders: 96 x 131 px around an 84 px iris, transposed in 1736 of 1801 frames of the blink
+    script, whose gaze error rose from 0.11-0.21 to 0.26-0.49 deg)"""
     box_grow: float = 1.3
     """a still frame's (or a new track's) fit is tried again in the detector's box grown by this about its centre,
     and that fit is taken if it is a larger boundary around the first (``core._larger_limbus``; 1 = off)"""
     box_grow_keep: float = 0.7
     """... and at least this share of the first fit's confidence"""
     box_grow_min_ratio: float = 1.1
-    """... and its mean radius at least this times the first fit's"""
+    """... and its horizontal extent at least this times the first fit's (lids hide the top and bottom, never a side)"""
     box_grow_darkness: float = 0.5
     """... and what lies between the two at least this dark (``core.annulus_darkness``: 1 as dark as the iris inside
     the first, 0 as bright as what is outside the second)"""

@@ -169,7 +169,7 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
         return fit
     e = fit.ellipse
     re = (e.a + e.b) / 2.0
-    if previous is not None and (previous.a + previous.b) / 2.0 < cfg.box_grow_min_ratio * re:
+    if previous is not None and _half_width(previous) < cfg.box_grow_min_ratio * _half_width(e):
         return fit  # the track is no larger boundary: its fit in the grown box is the first fit again
     cx, cy = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
     hw, hh = cfg.box_grow * (box[2] - box[0]) / 2.0, cfg.box_grow * (box[3] - box[1]) / 2.0
@@ -182,11 +182,20 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
         return fit
     g = alt.ellipse
     rg = (g.a + g.b) / 2.0
-    if rg < cfg.box_grow_min_ratio * re or math.hypot(g.cx - e.cx, g.cy - e.cy) > rg - re + 0.2 * rg:
-        return fit  # the same boundary, a smaller one, or one beside it rather than around it
+    if _half_width(g) < cfg.box_grow_min_ratio * _half_width(e) or math.hypot(g.cx - e.cx, g.cy - e.cy) > (
+            rg - re + 0.2 * rg):
+        # the same boundary, a smaller one, one beside it rather than around it, or one only taller (lids and lashes
+        # above and below the iris: a too-small box leaves out a side of the iris, which lids never hide)
+        return fit
     if annulus_darkness(mono, e, g) < cfg.box_grow_darkness:
         return fit  # what lies between them is not iris: the larger one runs over sclera, an instrument
     return alt
+
+
+def _half_width(e: Ellipse) -> float:
+    """Half the ellipse's horizontal extent."""
+    t = math.radians(e.angle_deg)
+    return math.hypot(e.a * math.cos(t), e.b * math.sin(t))
 
 
 def annulus_darkness(mono: Image, inner: Ellipse, outer: Ellipse) -> float:
