@@ -384,7 +384,9 @@ def test_config_defaults_validate_and_bad_fields_are_named() -> None:
     FitConfig().validate()
     for field, value in [("k", 0.0), ("k", 3.0), ("rays", 4), ("search_frac", 1.5), ("min_inlier_fraction", 2.0),
                          ("min_size_ratio", -1.0), ("max_size_ratio", 0.5), ("blur_sigma_px", math.nan),
-                         ("whiteness_range", (0.9, 0.7)), ("search_shrink", 0.0), ("min_inliers", 500)]:
+                         ("whiteness_range", (0.9, 0.7)), ("search_shrink", 0.0), ("min_inliers", 500),
+                         ("box_grow", 0.8), ("box_grow_min_ratio", 0.9), ("box_grow_darkness", math.nan),
+                         ("upright_ratio", 0.5), ("upright_ratio", -1.0)]:
         with pytest.raises(ValueError, match=field):
             msgspec.structs.replace(FitConfig(), **{field: value}).validate()
     with pytest.raises(msgspec.ValidationError):

@@ -29,6 +29,11 @@ the sclera stays bright while the iris and the skin darken, unless another chann
 darker against the sclera beside it (a blue iris on a reddish sclera: red). The whiteness weights of step 2
 are a setting, off by default: real scleras in shadow, warm or microscope light are seldom white.
 
+A detector's box around an eye it has not seen is often too small, and the fit in it takes a boundary inside the
+limbus: the fit is tried again in the box grown ``box_grow`` times and that fit is taken when it is a wider boundary
+around the first, about as well supported, with iris between the two (:func:`annulus_darkness`). A camera that sees
+the eye on its side can be set up (``upright_ratio``) to fit an eye opening taller than wide on the crop transposed.
+
 A pupil boxed as the iris (a dark iris in a dark photo; a dilated pupil) fits its box and its edge well: the
 confidence falls with its size against the eye opening (:func:`eye_size_agreement`) and with the larger
 concentric boundary around it (:func:`pupil_likeness`), so it is lost rather than tracked.
