@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from services.common.errors import BadInput
-from services.common.geometry import Ellipse, normalize_ellipse
+from services.common.geometry import Ellipse, half_extents, normalize_ellipse
 
 FOUND_CENTRE_FRAC = 0.25
 FOUND_RADIUS_FRAC = 0.15
@@ -252,9 +252,7 @@ def ellipse_iou(a: Ellipse, b: Ellipse) -> float:
 
 
 def box_of_ellipse(e: Ellipse) -> tuple[float, float, float, float]:
-    t = math.radians(e.angle_deg)
-    hx = math.hypot(e.a * math.cos(t), e.b * math.sin(t))
-    hy = math.hypot(e.a * math.sin(t), e.b * math.cos(t))
+    hx, hy = half_extents(e)
     return e.cx - hx, e.cy - hy, e.cx + hx, e.cy + hy
 
 
@@ -310,11 +308,11 @@ class View:
                 return img, entry
             return (cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if self.kind == "mono" else
                     np.ascontiguousarray(img[:, :, 2])), entry
-        if self.kind in ("mirror", "turn"):
+        if self.kind in ("mirror", "turn"):  # x -> w - 1 - x; a turn also y -> h - 1 - y
             h, w = img.shape[:2]
-            flip = 1 if self.kind == "mirror" else -1  # cv2.flip: 1 about the vertical axis, -1 both axes
-            m = np.array([[-1.0, 0.0, w - 1.0], [0.0, 1.0 if flip == 1 else -1.0, 0.0 if flip == 1 else h - 1.0]])
-            return np.ascontiguousarray(cv2.flip(img, flip)), _mapped(entry, m, 1.0)
+            turn = self.kind == "turn"
+            m = np.array([[-1.0, 0.0, w - 1.0], [0.0, -1.0 if turn else 1.0, h - 1.0 if turn else 0.0]])
+            return np.ascontiguousarray(cv2.flip(img, -1 if turn else 1)), _mapped(entry, m, 1.0)
         if self.kind == "quarter":  # clockwise on screen: pixel (x, y) -> (h - 1 - y, x)
             h = img.shape[0]
             m = np.array([[0.0, -1.0, h - 1.0], [1.0, 0.0, 0.0]])

@@ -44,6 +44,12 @@ def normalize_ellipse(cx: float, cy: float, ax1: float, ax2: float, angle_deg: f
     return Ellipse(float(cx), float(cy), a, b, ang)
 
 
+def half_extents(e: Ellipse) -> tuple[float, float]:
+    """Half the ellipse's horizontal and vertical extents (its axis-aligned box's half width and height)."""
+    t = math.radians(e.angle_deg)
+    return math.hypot(e.a * math.cos(t), e.b * math.sin(t)), math.hypot(e.a * math.sin(t), e.b * math.cos(t))
+
+
 def ellipse_from_cv(rect: tuple[tuple[float, float], tuple[float, float], float]) -> Ellipse:
     """Normalize an OpenCV ``RotatedRect`` from ``fitEllipse*``: ((cx, cy), (w, h), angle).
 

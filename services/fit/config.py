@@ -180,7 +180,7 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     script, whose gaze error rose from 0.11-0.21 to 0.26-0.49 deg)"""
     box_grow: float = 1.3
     """a still frame's (or a new track's) fit is tried again in the detector's box grown by this about its centre,
-    and that fit is taken if it is a larger boundary around the first (``core._larger_limbus``; 1 = off)"""
+    and that fit is taken if it is a wider boundary around the first (``core._larger_limbus``; 1 = off)"""
     box_grow_keep: float = 0.7
     """... and at least this share of the first fit's confidence"""
     box_grow_min_ratio: float = 1.1

@@ -56,7 +56,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from services.common.geometry import Ellipse, conic_to_ellipse, ellipse_from_cv, normalize_ellipse
+from services.common.geometry import Ellipse, conic_to_ellipse, ellipse_from_cv, half_extents, normalize_ellipse
 from services.fit.config import FitConfig
 
 FloatArray = NDArray[np.float64]
@@ -174,7 +174,7 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
         return fit
     e = fit.ellipse
     re = (e.a + e.b) / 2.0
-    if previous is not None and _half_width(previous) < cfg.box_grow_min_ratio * _half_width(e):
+    if previous is not None and half_extents(previous)[0] < cfg.box_grow_min_ratio * half_extents(e)[0]:
         return fit  # the track is no larger boundary: its fit in the grown box is the first fit again
     cx, cy = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
     hw, hh = cfg.box_grow * (box[2] - box[0]) / 2.0, cfg.box_grow * (box[3] - box[1]) / 2.0
@@ -187,7 +187,7 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
         return fit
     g = alt.ellipse
     rg = (g.a + g.b) / 2.0
-    if _half_width(g) < cfg.box_grow_min_ratio * _half_width(e) or math.hypot(g.cx - e.cx, g.cy - e.cy) > (
+    if half_extents(g)[0] < cfg.box_grow_min_ratio * half_extents(e)[0] or math.hypot(g.cx - e.cx, g.cy - e.cy) > (
             rg - re + 0.2 * rg):
         # the same boundary, a smaller one, one beside it rather than around it, or one only taller (lids and lashes
         # above and below the iris: a too-small box leaves out a side of the iris, which lids never hide)
@@ -195,12 +195,6 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
     if annulus_darkness(mono, e, g) < cfg.box_grow_darkness:
         return fit  # what lies between them is not iris: the larger one runs over sclera, an instrument
     return alt
-
-
-def _half_width(e: Ellipse) -> float:
-    """Half the ellipse's horizontal extent."""
-    t = math.radians(e.angle_deg)
-    return math.hypot(e.a * math.cos(t), e.b * math.sin(t))
 
 
 def annulus_darkness(mono: Image, inner: Ellipse, outer: Ellipse) -> float:
@@ -626,9 +620,7 @@ def box_agreement(e: Ellipse, box: BoxPx, cfg: FitConfig) -> float:
     at least the box's (lids clip the box, never the ellipse). Differences within the box's own error
     (``box_tolerance``) cost nothing; a fit to a pupil, a lid fold or an instrument's edge is smaller than the
     box or off its centre."""
-    t = math.radians(e.angle_deg)
-    hx = math.hypot(e.a * math.cos(t), e.b * math.sin(t))
-    hy = math.hypot(e.a * math.sin(t), e.b * math.cos(t))
+    hx, hy = half_extents(e)
     bw, bh = (box[2] - box[0]) / 2.0, (box[3] - box[1]) / 2.0
     tol = cfg.box_tolerance
 

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from services.common.geometry import Ellipse, Intrinsics, conic_to_ellipse, project_circle_conic
+from services.common.geometry import Ellipse, Intrinsics, conic_to_ellipse, half_extents, project_circle_conic
 from services.sim.appearance import IRIS_EXTENT, SCLERA_EXTENT, Appearance, Bar, Disc, Lids
 from services.sim.errors import SynthError
 from services.sim.model import EyeInCamera, EyeState, eye_in_camera
@@ -188,9 +188,7 @@ PixelBox = tuple[int, int, int, int]  # x0, y0, x1, y1: integer pixel indices, e
 
 
 def _bbox(camera: Intrinsics, e: Ellipse, margin: float) -> PixelBox | None:
-    t = math.radians(e.angle_deg)
-    hx = math.hypot(e.a * math.cos(t), e.b * math.sin(t)) + margin
-    hy = math.hypot(e.a * math.sin(t), e.b * math.cos(t)) + margin
+    hx, hy = (v + margin for v in half_extents(e))
     x0, y0 = max(0, math.floor(e.cx - hx)), max(0, math.floor(e.cy - hy))
     x1, y1 = min(camera.width, math.ceil(e.cx + hx) + 1), min(camera.height, math.ceil(e.cy + hy) + 1)
     return (x0, y0, x1, y1) if x0 < x1 and y0 < y1 else None
