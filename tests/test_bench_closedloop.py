@@ -315,7 +315,8 @@ def test_a_short_run_writes_every_figure(tmp_path: Path, capsys: pytest.CaptureF
     assert all(math.isfinite(v) for v in _numbers(fig))
     flat = cl.flat_figures(s)
     assert all(v is not None for v in flat.values()), flat
-    assert s["tracking"]["frames"] >= 0.9 * s["frames"] and s["tracking"]["tracked"] >= 0.8 * s["frames"]
+    assert s["tracking"]["frames"] >= 0.9 * s["frames"] and s["tracking"]["tracked"] >= 0.8 * s["frames"], (
+        s["tracking"], s.get("skipped"), printed)
     assert s["gaze_deg"]["n"] == s["tracking"]["tracked"] and s["gaze_deg"]["max"] < 20.0
     settled = s["aim_settled"]
     assert settled["frames"] > 0 and 200.0 <= settled["distance_min_mm"] <= settled["distance_max_mm"] <= 220.0

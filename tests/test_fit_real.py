@@ -80,7 +80,7 @@ def test_a_box_around_part_of_a_real_iris_gives_the_limbus_not_a_boundary_inside
     ann = load_annotations(REAL / "photos.json")
     counts = {}
     for grow in (1.0, CFG.box_grow):
-        cfg = msgspec.structs.replace(CFG, box_grow=grow)
+        cfg = msgspec.structs.replace(CFG, box_grow=grow, box_extend=CFG.box_extend if grow > 1.0 else 0.0)
         found = 0
         for e in ann.entries:
             if e.split != "train" or e.limbus is None or e.iris_box is None:
@@ -96,6 +96,33 @@ def test_a_box_around_part_of_a_real_iris_gives_the_limbus_not_a_boundary_inside
         counts[grow] = found
     assert counts[CFG.box_grow] >= 28, counts  # of 40 (23 without the grown box)
     assert counts[CFG.box_grow] >= counts[1.0] + 4, counts
+
+
+def test_a_box_that_misses_one_side_of_a_real_iris_gives_the_limbus() -> None:
+    """The detector's box beside a highlight or around the darker part of an unseen iris misses a side of it, which
+    a box grown about its centre does not reach: the fit is also tried in the box widened to one side
+    (``box_extend``). Boxes missing 0.3 of the annotated iris box's width, on one side, then the other."""
+    ann = load_annotations(REAL / "photos.json")
+    counts = {}
+    for extend in (0.0, CFG.box_extend):
+        cfg = msgspec.structs.replace(CFG, box_extend=extend)
+        found = wrong = 0
+        for e in ann.entries:
+            if e.split != "train" or e.limbus is None or e.iris_box is None:
+                continue
+            img = read_image(ann.resolve(e.image))
+            x0, y0, x1, y1 = e.iris_box
+            w, h = x1 - x0, y1 - y0
+            top, bottom = y0 + 0.05 * h, y1 - 0.05 * h
+            for box in ((x0 + 0.3 * w, top, x1, bottom), (x0, top, x1 - 0.3 * w, bottom)):
+                f = fit_iris(img, (0, 0), box, e.eye_box, cfg)
+                right = f.found and f.ellipse is not None and is_found(f.ellipse, e.limbus)
+                found += right
+                wrong += f.found and not right
+        counts[extend] = (found, wrong)
+    assert counts[CFG.box_extend][0] >= 25, counts  # of 40 (27 now, 21 without the widened boxes)
+    assert counts[CFG.box_extend][0] >= counts[0.0][0] + 4, counts
+    assert counts[CFG.box_extend][1] <= counts[0.0][1], counts  # and fewer wrong ones (8 against 14)
 
 
 def test_an_eye_opening_taller_than_wide_is_fitted_as_the_upright_eye_transposed() -> None:

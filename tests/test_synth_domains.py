@@ -52,6 +52,20 @@ def test_the_two_domain_scenes_render_at_their_size_with_the_truth_inside_the_fr
     assert turn < (10.0 if name == "surgery1080" else 40.0)  # the surgical eye hardly moves
 
 
+def test_the_nir_iris_camera_scene_is_a_mono_close_up_with_lids_over_the_limbus() -> None:
+    """niriris640: an iris camera's enrolment stills (a long lens, LED glints): mono, the iris ~220 px across in a
+    640x480 frame, near the camera's axis, the lids over the top and bottom of the limbus."""
+    scene = get_scene("niriris640")
+    assert (scene.camera.width, scene.camera.height) == (640, 480)
+    for i in (0, 150, 299):
+        img, t = scene.render(i)
+        assert np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 1], img[..., 2])
+        assert 200.0 <= 2.0 * t.iris.a <= 240.0
+        assert 0.6 < t.iris_visible_fraction < 0.9  # the lids hide part of the limbus
+        los = -np.asarray(t.center_mm) / np.linalg.norm(t.center_mm)
+        assert math.degrees(math.acos(float(np.asarray(t.normal) @ los))) < 10.0  # near the camera's axis
+
+
 def a_inside(c: float, r: float, side: int) -> bool:
     return c - r >= -0.5 and c + r <= side - 0.5
 

@@ -20,7 +20,11 @@ class DetectConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     iou_threshold: float = 0.5
     intra_op_threads: int = 1
     max_detections: int = 100
-    crop_margin: float = 0.35
+    crop_margin: float = 0.5
+    """the crop sent to fit: the iris box grown by this x its size on each side (cut to the eye-region box). On
+    eyes it was not trained on the detector's iris box often misses a side of the iris (on the real validation
+    photos its width is 0.91 of the annotated box's, median, 0.42 at p10): 0.35 left the limbus of such an iris at
+    or beyond the crop's edge, where fit could not find it"""
     keep_all: bool = False
     default_imgsz: int = 640
     zoom: bool = True

@@ -181,8 +181,18 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     box_grow: float = 1.3
     """a still frame's (or a new track's) fit is tried again in the detector's box grown by this about its centre,
     and that fit is taken if it is a wider boundary around the first (``core._larger_limbus``; 1 = off)"""
-    box_grow_keep: float = 0.7
-    """... and at least this share of the first fit's confidence"""
+    box_extend: float = 0.35
+    """... and in the detector's box widened by this x its width to the left, then to the right (and grown by
+    box_grow up and down): a box beside a highlight or around the darker part of an iris misses one side of it,
+    which a box grown about its centre does not reach (0 = only the grown box)"""
+    box_extend_side_darkness: float = 0.3
+    """... to a side only where just outside the first fit the image is darker than on its other side by this share
+    of the step from the iris inside it (``core.dark_sides``: the iris going on beyond a boundary inside it; 0 = to
+    both sides always). It halves the cost on a still frame, where each of these fits is another fit"""
+    box_grow_keep: float = 0.5
+    """... and at least this share of the first fit's confidence: a boundary inside the limbus is often the crisper
+    edge (the limbus of a light iris against a bright sclera, softer; a grey view), so the larger fit may be less
+    well supported and still be the limbus, which what lies between the two (box_grow_darkness) tells"""
     box_grow_min_ratio: float = 1.1
     """... and its horizontal extent at least this times the first fit's (lids hide the top and bottom, never a side)"""
     box_grow_darkness: float = 0.5
@@ -248,6 +258,10 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             ("track_keep", math.isfinite(self.track_keep) and 0.0 < self.track_keep <= 1.0, "must be in (0, 1]"),
             ("box_grow", math.isfinite(self.box_grow) and 1.0 <= self.box_grow <= 3.0,
              "must be in [1, 3] (1: the fit is not tried in a grown box)"),
+            ("box_extend", math.isfinite(self.box_extend) and 0.0 <= self.box_extend <= 1.0,
+             "must be in [0, 1] (0: the box is not widened to one side)"),
+            ("box_extend_side_darkness", math.isfinite(self.box_extend_side_darkness)
+             and 0.0 <= self.box_extend_side_darkness <= 1.0, "must be in [0, 1]"),
             ("box_grow_keep", math.isfinite(self.box_grow_keep) and 0.0 <= self.box_grow_keep <= 2.0,
              "must be in [0, 2]"),
             ("box_grow_min_ratio", math.isfinite(self.box_grow_min_ratio) and self.box_grow_min_ratio >= 1.0,

@@ -30,8 +30,10 @@ darker against the sclera beside it (a blue iris on a reddish sclera: red). The 
 are a setting, off by default: real scleras in shadow, warm or microscope light are seldom white.
 
 A detector's box around an eye it has not seen is often too small, and the fit in it takes a boundary inside the
-limbus: the fit is tried again in the box grown ``box_grow`` times and that fit is taken when it is a wider boundary
-around the first, about as well supported, with iris between the two (:func:`annulus_darkness`). A camera that sees
+limbus: the fit is tried again in the box grown ``box_grow`` times, and widened by ``box_extend`` of its width to the
+left and to the right (a box that misses one side of the iris), and such a fit is taken when it is a wider boundary
+around the first, with at least ``box_grow_keep`` of its confidence and iris between the two
+(:func:`annulus_darkness`). A camera that sees
 the eye on its side can be set up (``upright_ratio``) to fit an eye opening taller than wide on the crop transposed.
 
 A pupil boxed as the iris (a dark iris in a dark photo; a dilated pupil) fits its box and its edge well: the
@@ -125,7 +127,7 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
         box, sclera = _transposed_box(box), _transposed_box(sclera)
         prev = None if prev is None else transposed(prev)
     fit = _fit_box(mono, crop, box, sclera, config, prev, previous_confidence)
-    if config.box_grow > 1.0:
+    if config.box_grow > 1.0 or config.box_extend > 0.0:
         fit = _larger_limbus(fit, mono, crop, box, sclera, config, prev, previous_confidence)
     if turned and fit.ellipse is not None:
         fit = replace(fit, ellipse=transposed(fit.ellipse))
@@ -164,8 +166,9 @@ def _fit_box(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: Fi
 
 def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None,
                    cfg: FitConfig, previous: Ellipse | None, previous_confidence: float) -> FitResult:
-    """The fit in ``box`` grown by ``box_grow`` about its centre, when it finds a larger boundary around ``fit``
-    about as well supported (``box_grow_keep`` x its confidence): the limbus is the outermost iris edge.
+    """The fit in a larger box (:func:`grown_boxes`: ``box`` grown about its centre, widened to one side), when it
+    finds a wider boundary around ``fit`` with iris between the two, and at least ``box_grow_keep`` x its
+    confidence: the limbus is the outermost iris edge. Of several such fits, the most confident.
 
     A detector's box around an eye it has not seen is often too small -- a part of the iris beside a highlight,
     the pupil and the iris around it -- and the fit in it takes a boundary inside the limbus (one side on the
@@ -176,25 +179,83 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
     re = (e.a + e.b) / 2.0
     if previous is not None and half_extents(previous)[0] < cfg.box_grow_min_ratio * half_extents(e)[0]:
         return fit  # the track is no larger boundary: its fit in the grown box is the first fit again
+    best = fit
+    sides = dark_sides(mono, e, cfg.box_extend_side_darkness)
+    for grown in grown_boxes(box, mono.shape, cfg, previous is not None, sides):
+        # with a track, only its start: the track is the larger boundary if it was taken a frame ago, and otherwise
+        # the fit in the grown box would search all over again on every frame of a video
+        alt = _fit_box(mono, crop, grown, sclera, cfg, previous, previous_confidence, track_only=previous is not None)
+        if not alt.found or alt.ellipse is None or alt.confidence < cfg.box_grow_keep * fit.confidence:
+            continue
+        g = alt.ellipse
+        rg = (g.a + g.b) / 2.0
+        if half_extents(g)[0] < cfg.box_grow_min_ratio * half_extents(e)[0] or math.hypot(
+                g.cx - e.cx, g.cy - e.cy) > (rg - re + 0.2 * rg):
+            # the same boundary, a smaller one, one beside it rather than around it, or one only taller (lids and
+            # lashes above and below the iris: a too-small box leaves out a side of the iris, which lids never hide)
+            continue
+        if annulus_darkness(mono, e, g) < cfg.box_grow_darkness:
+            continue  # what lies between them is not iris: the larger one runs over sclera, an instrument
+        if best is fit or alt.confidence > best.confidence:
+            best = alt
+    return best
+
+
+def grown_boxes(box: BoxPx, shape: tuple[int, ...], cfg: FitConfig, tracked: bool,
+                sides: tuple[bool, bool] = (True, True)) -> list[BoxPx]:
+    """The boxes a larger limbus is looked for in: ``box`` grown by ``box_grow`` about its centre, then (unless a
+    track leads the fit) widened by ``box_extend`` of its width to the left and to the right (``sides``: which of
+    the two): a detector's box beside a highlight or around the darker half of an iris misses one side of it.
+    Cut to the image."""
     cx, cy = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
-    hw, hh = cfg.box_grow * (box[2] - box[0]) / 2.0, cfg.box_grow * (box[3] - box[1]) / 2.0
-    h, w = mono.shape[:2]
-    grown = (max(cx - hw, 0.0), max(cy - hh, 0.0), min(cx + hw, w - 1.0), min(cy + hh, h - 1.0))
-    # with a track, only its start: the track is the larger boundary if it was taken a frame ago, and otherwise the
-    # fit in the grown box would search all over again on every frame of a video
-    alt = _fit_box(mono, crop, grown, sclera, cfg, previous, previous_confidence, track_only=previous is not None)
-    if not alt.found or alt.ellipse is None or alt.confidence < cfg.box_grow_keep * fit.confidence:
-        return fit
-    g = alt.ellipse
-    rg = (g.a + g.b) / 2.0
-    if half_extents(g)[0] < cfg.box_grow_min_ratio * half_extents(e)[0] or math.hypot(g.cx - e.cx, g.cy - e.cy) > (
-            rg - re + 0.2 * rg):
-        # the same boundary, a smaller one, one beside it rather than around it, or one only taller (lids and lashes
-        # above and below the iris: a too-small box leaves out a side of the iris, which lids never hide)
-        return fit
-    if annulus_darkness(mono, e, g) < cfg.box_grow_darkness:
-        return fit  # what lies between them is not iris: the larger one runs over sclera, an instrument
-    return alt
+    bw, bh = box[2] - box[0], box[3] - box[1]
+    hw, hh = cfg.box_grow * bw / 2.0, cfg.box_grow * bh / 2.0
+    h, w = shape[:2]
+    out = [(cx - hw, cy - hh, cx + hw, cy + hh)] if cfg.box_grow > 1.0 else []
+    if cfg.box_extend > 0 and not tracked:
+        dy = (cfg.box_grow - 1.0) * bh / 2.0
+        if sides[0]:
+            out.append((box[0] - cfg.box_extend * bw, box[1] - dy, box[2], box[3] + dy))
+        if sides[1]:
+            out.append((box[0], box[1] - dy, box[2] + cfg.box_extend * bw, box[3] + dy))
+    return [(max(b[0], 0.0), max(b[1], 0.0), min(b[2], w - 1.0), min(b[3], h - 1.0)) for b in out]
+
+
+def dark_sides(mono: Image, e: Ellipse, least: float) -> tuple[bool, bool]:
+    """Whether just outside ``e`` (1.05-1.25 of it), on its left and on its right (+-40 degrees of the horizontal),
+    the image is darker than on the other side by at least ``least`` of the step from the iris just inside (0.75-0.95)
+    to the brighter side: the iris going on beyond a boundary inside it, where the limbus (sclera beyond, on both
+    sides) would not. True for a side that cannot be measured (outside the crop); (True, True) if ``least`` <= 0."""
+    if least <= 0:
+        return True, True
+    ux, uy = ellipse_rays(e, np.concatenate([np.linspace(140.0, 220.0, 9), np.linspace(-40.0, 40.0, 9)]))
+    scales = np.array([0.75, 0.85, 0.95, 1.05, 1.15, 1.25])
+    xs = (e.cx + np.outer(scales, ux)).astype(np.float32)
+    ys = (e.cy + np.outer(scales, uy)).astype(np.float32)
+    vals = cv2.remap(mono.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=math.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        inside = float(np.nanmedian(vals[:3]))
+        out = [float(np.nanmedian(vals[3:, :9])), float(np.nanmedian(vals[3:, 9:]))]
+    if not all(math.isfinite(x) for x in (inside, *out)):
+        return True, True
+    step = max(out) - inside
+    if step <= 0:
+        return True, True
+    return out[0] <= out[1] - least * step, out[1] <= out[0] - least * step
+
+
+def ellipse_rays(e: Ellipse, deg: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The points of ``e`` in the image directions ``deg`` (degrees, from its centre: 0 to the right, 90 down),
+    relative to its centre: rays through them at a scale s reach s times the ellipse (the sectors are image
+    directions, not the ellipse's parametric angle)."""
+    t = np.radians(deg)
+    th = math.radians(e.angle_deg)
+    c, s = math.cos(th), math.sin(th)
+    ux0, uy0 = np.cos(t), np.sin(t)
+    norm = np.hypot((c * ux0 + s * uy0) / e.a, (-s * ux0 + c * uy0) / e.b)
+    return ux0 / norm, uy0 / norm
 
 
 def annulus_darkness(mono: Image, inner: Ellipse, outer: Ellipse) -> float:
@@ -512,14 +573,7 @@ def pupil_likeness(mono: Image, e: Ellipse, band: tuple[float, float] | None, cf
         return 0.0
     scales = np.arange(0.9, 3.0 + 1e-9, 0.025)
     deg = np.concatenate([np.linspace(-40.0, 40.0, 17), np.linspace(140.0, 220.0, 17)])
-    t = np.radians(deg)
-    th = math.radians(e.angle_deg)
-    c, s = math.cos(th), math.sin(th)
-    # the sectors are image directions: the parametric angle of the point in direction t
-    ux0, uy0 = np.cos(t), np.sin(t)
-    u, v = (c * ux0 + s * uy0) / e.a, (-s * ux0 + c * uy0) / e.b
-    norm = np.hypot(u, v)
-    ux, uy = ux0 / norm, uy0 / norm  # the ellipse's point in each direction, relative to its centre
+    ux, uy = ellipse_rays(e, deg)
     xs = (e.cx + np.outer(scales, ux)).astype(np.float32)
     ys = (e.cy + np.outer(scales, uy)).astype(np.float32)
     vals = cv2.remap(mono.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,

@@ -448,6 +448,32 @@ def _nir384() -> Scene:
                  pupil_radius_mm=lambda t: 2.6 + 0.4 * math.sin(2.0 * math.pi * t))
 
 
+NIR_IRIS_FX = 1600.0  # an iris camera's long lens
+NIR_IRIS_CENTER = np.array([1.5, 0.8, NIR_IRIS_FX * IRIS_RADIUS_MM / 110.0 + LIMBUS_DEPTH_MM])  # iris ~220 px across
+
+
+def _niriris640() -> Scene:
+    seed = 640
+    base = rotation_between(FACING, -NIR_IRIS_CENTER / np.linalg.norm(NIR_IRIS_CENTER))
+    lids = Lids(half_width_deg=50.0, upper_deg=17.0, lower_deg=24.0, tilt_deg=-3.0, lash_darkening=0.8, shadow=0.35)
+    lights = tuple(Light(direction=d, intensity=0.12, specular=255.0, spec_width=0.015)
+                   for d in ((0.12, 0.05, -1.0), (-0.12, 0.05, -1.0)))
+
+    def appearance(textures: Textures, t: float, camera: Intrinsics) -> Appearance:
+        app = nir_appearance(textures, np.random.default_rng([seed, 1]), lids=lids, lights=lights)
+        return replace(app, level=0.9 + 0.05 * math.sin(2.0 * math.pi * t), blur_sigma_px=0.9, noise_sigma=2.5,
+                       shot_noise=0.1, jpeg_quality=None)
+
+    def gaze(t: float) -> F64:  # an enrolment still: the eye near the camera's axis, small fixation shifts
+        return base @ rot_y(6.0 * math.sin(2.0 * math.pi * t)) @ rot_x(4.0 * math.sin(4.0 * math.pi * t)) @ FACING
+
+    camera = Intrinsics(width=640, height=480, fx=NIR_IRIS_FX, fy=NIR_IRIS_FX, cx=319.5, cy=239.5)
+    return Scene("niriris640", "640x480 NIR iris camera (enrolment stills): the iris ~220 px across, two LED glints "
+                 "by the pupil, lids over the top and bottom of the limbus, near the camera's axis",
+                 camera, _point(NIR_IRIS_CENTER), gaze, nir_look(np.random.default_rng([seed, 0])), appearance,
+                 seed=seed, pupil_radius_mm=lambda t: 2.2 + 0.5 * math.sin(2.0 * math.pi * t))
+
+
 # ------------------------------------------------------------------------------------- closed-loop arm scenarios
 
 ARM_FPS = 20.0
@@ -1057,6 +1083,7 @@ SCENES: dict[str, Callable[[], Scene]] = {
     "lidsoff1080": _lidsoff1080,
     "surgery1080": _surgery1080,
     "nir384": _nir384,
+    "niriris640": _niriris640,
     "arm640steps": lambda: _arm640steps().scene,
     "arm640short": lambda: _arm640short().scene,
     "arm640sweep": lambda: _arm640sweep().scene,
