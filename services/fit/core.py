@@ -31,7 +31,8 @@ are a setting, off by default: real scleras in shadow, warm or microscope light 
 
 A detector's box around an eye it has not seen is often too small, and the fit in it takes a boundary inside the
 limbus: the fit is tried again in the box grown ``box_grow`` times, and widened by ``box_extend`` of its width to the
-left and to the right (a box that misses one side of the iris), and such a fit is taken when it is a wider boundary
+side where the iris goes on beyond the first fit (:func:`dark_sides`: a box that misses one side of the iris), and
+such a fit is taken when it is a wider boundary
 around the first, with at least ``box_grow_keep`` of its confidence and iris between the two
 (:func:`annulus_darkness`). A camera that sees
 the eye on its side can be set up (``upright_ratio``) to fit an eye opening taller than wide on the crop transposed.
@@ -225,7 +226,8 @@ def dark_sides(mono: Image, e: Ellipse, least: float) -> tuple[bool, bool]:
     """Whether just outside ``e`` (1.05-1.25 of it), on its left and on its right (+-40 degrees of the horizontal),
     the image is darker than on the other side by at least ``least`` of the step from the iris just inside (0.75-0.95)
     to the brighter side: the iris going on beyond a boundary inside it, where the limbus (sclera beyond, on both
-    sides) would not. True for a side that cannot be measured (outside the crop); (True, True) if ``least`` <= 0."""
+    sides) would not. (True, True) -- try both -- if either side cannot be measured (outside the crop), or if
+    ``least`` <= 0."""
     if least <= 0:
         return True, True
     ux, uy = ellipse_rays(e, np.concatenate([np.linspace(140.0, 220.0, 9), np.linspace(-40.0, 40.0, 9)]))
