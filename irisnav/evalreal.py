@@ -17,7 +17,7 @@ green, tracked estimate blue when found, red when wrong, untracked fit yellow) i
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -306,6 +306,32 @@ def rows_of(figs: dict[str, Any]) -> list[list[Any]]:
                      f"{c['right']['min']}/{c['wrong']['max']}", f"{f['arm_follows']}/{f['arm_acquires']}"])
     return rows
 
+
+def seed_spread(runs: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -> dict[str, Any]:
+    """How the found and wrong counts of each (set, split[, view]) row move over RANSAC seeds: ``runs[i]`` is one
+    evaluation's figures (as :func:`evaluate_real` returns them, rows by name) with the fit's seed ``seeds[i]``.
+    On a few images a single run's figures move by an image or so with the seed alone; a change is worth as much as
+    it holds over seeds."""
+    out: dict[str, Any] = {}
+    for name, f in runs[0].items():
+        if "found" not in f:
+            continue
+        rows = [r[name] for r in runs]
+        found = [int(r["found"]) for r in rows]
+        wrong = [int(r["tracked"]) - int(r["found"]) for r in rows]
+        out[name] = {"images": int(f["images"]), "seeds": list(seeds), "found": found, "wrong": wrong,
+                     "found_mean": round(sum(found) / len(found), 3), "wrong_mean": round(sum(wrong) / len(wrong), 3)}
+    return out
+
+
+def spread_rows(spread: Mapping[str, Any]) -> list[list[Any]]:
+    return [[name, s["images"], " ".join(str(v) for v in s["found"]), f"{min(s['found'])}-{max(s['found'])}",
+             s["found_mean"], " ".join(str(v) for v in s["wrong"]), f"{min(s['wrong'])}-{max(s['wrong'])}",
+             s["wrong_mean"]] for name, s in spread.items()]
+
+
+SPREAD_HEADERS = ["set/split", "images", "found per seed", "found range", "found mean", "wrong per seed",
+                  "wrong range", "wrong mean"]
 
 HEADERS = ["set/split", "images", "tracked", "of them gaze in doubt", "found", "found rate", "precision",
            "err med px", "err p95 px", "IoU med", "jitter px", "conf right min/wrong max",

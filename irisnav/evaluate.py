@@ -191,6 +191,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--fit-set", action="append", default=[], metavar="KEY=VALUE",
                    help="a fit setting (as the fit stage's --set), e.g. min_confidence=0")
     p.add_argument("--photo-focal-scale", type=float, default=1.5, help="with --real: photos' f in image widths")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="with --real: run again with the fit's RANSAC seed +1 ... +N-1 and print how the found and "
+                        "wrong counts move over the N seeds (a few images' figures move by one with the seed alone)")
     from irisnav.realdata import VIEW_HELP
 
     p.add_argument("--view", action="append", default=[], metavar="VIEW",
@@ -245,12 +248,17 @@ def _fit_config(overrides: list[str]) -> FitConfig:
 
 
 def main_real(args: argparse.Namespace) -> int:
-    from irisnav.evalreal import HEADERS, evaluate_real, rows_of
+    import msgspec
+
+    from irisnav.evalreal import HEADERS, SPREAD_HEADERS, evaluate_real, rows_of, seed_spread, spread_rows
     from irisnav.realdata import parse_view
 
     splits = ["train", "val"] if args.split == "all" else [args.split]
     figs: dict[str, Any] = {}
+    spreads: dict[str, Any] = {}
     try:
+        if args.seeds < 1:
+            raise BadInput(f"--seeds {args.seeds}: must be at least 1")
         fit_cfg = _fit_config(args.fit_set)
         views = [parse_view(v) for v in args.view] or [parse_view("as-is")]
         for path in args.real:
@@ -271,10 +279,23 @@ def main_real(args: argparse.Namespace) -> int:
                     print(f"{name}: {v['frames']} frames, tracked-centre jitter {v['jitter_px']}")
             for label, sheet in sheets:
                 print(f"overlay sheet{label}: {sheet}")
+            if args.seeds > 1:
+                seeds = [fit_cfg.seed + i for i in range(args.seeds)]
+                runs = [f]
+                for seed in seeds[1:]:
+                    cfg = msgspec.structs.replace(fit_cfg, seed=seed)
+                    again: dict[str, Any] = {}
+                    for view in views:
+                        again.update(evaluate_real(path, args.model, splits, args.photo_focal_scale, None,
+                                                   fit_config=cfg, view=view))
+                    runs.append(again)
+                spreads[path.name] = seed_spread(runs, seeds)
+                print(table(f"{path.name}: over RANSAC seeds {', '.join(map(str, seeds))} (wrong = tracked, not found)",
+                            SPREAD_HEADERS, spread_rows(spreads[path.name])))
     except BadInput as exc:
         print(f"irisnav eval: {exc}", file=sys.stderr)
         return 2
-    write_json(args.json, {"real": figs})
+    write_json(args.json, {"real": figs, **({"seed_spread": spreads} if spreads else {})})
     return 0
 
 

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from irisnav.evalreal import evaluate_real
+from irisnav.evalreal import evaluate_real, seed_spread
 from irisnav.evaluate import main
 from irisnav.realdata import Entry, View, ellipse_mask, parse_view
 from services.common.errors import BadInput
@@ -132,3 +132,37 @@ def test_eval_real_reports_each_view_in_its_own_rows(tmp_path: Path, capsys: pyt
     assert abs(cx - 130) < 15 and abs(cy - 97) < 15, (cx, cy)
     assert main([*args, "--view", "sideways"]) == 2
     assert "sideways" in capsys.readouterr().err
+
+
+def test_eval_real_reports_the_spread_over_ransac_seeds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    img, entry = _eye()
+    cv2.imwrite(str(tmp_path / "eye.png"), img)
+    (tmp_path / "photos.json").write_text(json.dumps({"version": 1, "sequences": {}, "entries": [entry.to_json()]}))
+    out = tmp_path / "out.json"
+    args = ["--real", str(tmp_path / "photos.json"), "--split", "train", "--json", str(out), "--view", "as-is",
+            "--view", "mono", "--fit-set", "seed=4"]
+    assert main([*args, "--seeds", "3"]) == 0
+    doc = json.loads(out.read_text())
+    spread = doc["seed_spread"]["photos.json"]
+    assert set(spread) == {"photos/train", "photos/train@mono"}
+    for name, s in spread.items():
+        assert s["seeds"] == [4, 5, 6] and s["images"] == 1
+        assert len(s["found"]) == len(s["wrong"]) == 3
+        assert s["found"][0] == doc["real"]["photos.json"][name]["found"]  # the first seed is the run reported
+        assert s["wrong"][0] == doc["real"]["photos.json"][name]["tracked"] - s["found"][0]
+        assert all(f >= 0 and w >= 0 and f + w <= 1 for f, w in zip(s["found"], s["wrong"], strict=True))
+    printed = capsys.readouterr().out
+    assert "over RANSAC seeds 4, 5, 6" in printed and "found per seed" in printed
+    assert main([*args[:4], "--seeds", "0"]) == 2
+    assert "--seeds 0" in capsys.readouterr().err
+    assert main(args) == 0 and "seed_spread" not in json.loads(out.read_text())  # one seed: as before
+
+
+def test_seed_spread_counts_found_and_wrong_per_seed() -> None:
+    def row(found: int, tracked: int) -> dict[str, int]:
+        return {"images": 16, "found": found, "tracked": tracked}
+
+    runs = [{"photos/val": row(12, 13), "clip/sequence": {"frames": 9}},
+            {"photos/val": row(11, 14), "clip/sequence": {"frames": 9}}]
+    assert seed_spread(runs, [0, 1]) == {"photos/val": {"images": 16, "seeds": [0, 1], "found": [12, 11],
+                                                        "wrong": [1, 3], "found_mean": 11.5, "wrong_mean": 2.0}}
