@@ -92,7 +92,9 @@ def test_real_surgery_turned_a_quarter_validation_floors(surgery_quarter: dict[s
 #: 0.750 / 0.923 / 1.44 px, mono 0.688 / 0.733 / 2.11 px. Turned a quarter (``--view quarter``) the surgery block is
 #: found 0.692 with precision 1.000 with the fit set up for a camera on its side (``upright_ratio`` 1.15: an eye
 #: opening taller than wide is fitted transposed); 0.385 / 0.385 without (the lid band and the lateral sectors
-#: expect lids above and below).
+#: expect lids above and below). Since the fit also tries the box widened to one side and detect's crop is the iris
+#: box grown by 0.5: photos 0.812 / 0.929 / 1.48 px (12-13 found over RANSAC seeds 0-3), mono 0.688 / 0.786 / 1.56
+#: px, surgery 1.000 / 1.000 / 4.5 px, jitter 0.51 px; the quarter-turned block with upright_ratio 0.692 / 1.000.
 FLOORS: dict[str, dict[str, float]] = {
     "photos": {"found_rate": 0.68, "precision": 0.84, "centre_err_median_px": 1.6},
     "photos_mono": {"found_rate": 0.62, "precision": 0.66, "centre_err_median_px": 2.6},

@@ -181,11 +181,13 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
     if previous is not None and half_extents(previous)[0] < cfg.box_grow_min_ratio * half_extents(e)[0]:
         return fit  # the track is no larger boundary: its fit in the grown box is the first fit again
     best = fit
-    sides = dark_sides(mono, e, cfg.box_extend_side_darkness)
-    for grown in grown_boxes(box, mono.shape, cfg, previous is not None, sides):
+    tracked = previous is not None
+    # the widened boxes are for a new track only: the side to widen to is measured only then
+    sides = (False, False) if tracked or cfg.box_extend <= 0 else dark_sides(mono, e, cfg.box_extend_side_darkness)
+    for grown in grown_boxes(box, mono.shape, cfg, tracked, sides):
         # with a track, only its start: the track is the larger boundary if it was taken a frame ago, and otherwise
         # the fit in the grown box would search all over again on every frame of a video
-        alt = _fit_box(mono, crop, grown, sclera, cfg, previous, previous_confidence, track_only=previous is not None)
+        alt = _fit_box(mono, crop, grown, sclera, cfg, previous, previous_confidence, track_only=tracked)
         if not alt.found or alt.ellipse is None or alt.confidence < cfg.box_grow_keep * fit.confidence:
             continue
         g = alt.ellipse
@@ -230,12 +232,8 @@ def dark_sides(mono: Image, e: Ellipse, least: float) -> tuple[bool, bool]:
     ``least`` <= 0."""
     if least <= 0:
         return True, True
-    ux, uy = ellipse_rays(e, np.concatenate([np.linspace(140.0, 220.0, 9), np.linspace(-40.0, 40.0, 9)]))
-    scales = np.array([0.75, 0.85, 0.95, 1.05, 1.15, 1.25])
-    xs = (e.cx + np.outer(scales, ux)).astype(np.float32)
-    ys = (e.cy + np.outer(scales, uy)).astype(np.float32)
-    vals = cv2.remap(mono.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=math.nan)
+    vals, _ = ray_samples(mono, e, np.array([0.75, 0.85, 0.95, 1.05, 1.15, 1.25]),
+                          np.concatenate([np.linspace(140.0, 220.0, 9), np.linspace(-40.0, 40.0, 9)]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         inside = float(np.nanmedian(vals[:3]))
@@ -248,16 +246,20 @@ def dark_sides(mono: Image, e: Ellipse, least: float) -> tuple[bool, bool]:
     return out[0] <= out[1] - least * step, out[1] <= out[0] - least * step
 
 
-def ellipse_rays(e: Ellipse, deg: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """The points of ``e`` in the image directions ``deg`` (degrees, from its centre: 0 to the right, 90 down),
-    relative to its centre: rays through them at a scale s reach s times the ellipse (the sectors are image
-    directions, not the ellipse's parametric angle)."""
+def ray_samples(mono: Image, e: Ellipse, scales: FloatArray, deg: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The image along rays from ``e``'s centre in the image directions ``deg`` (degrees: 0 to the right, 90 down;
+    image directions, not the ellipse's parametric angle), at ``scales`` times the ellipse: (values, their rows),
+    both ``len(scales) x len(deg)``; NaN outside the image."""
     t = np.radians(deg)
     th = math.radians(e.angle_deg)
     c, s = math.cos(th), math.sin(th)
     ux0, uy0 = np.cos(t), np.sin(t)
-    norm = np.hypot((c * ux0 + s * uy0) / e.a, (-s * ux0 + c * uy0) / e.b)
-    return ux0 / norm, uy0 / norm
+    norm = np.hypot((c * ux0 + s * uy0) / e.a, (-s * ux0 + c * uy0) / e.b)  # the ellipse's point in each direction
+    xs = (e.cx + np.outer(scales, ux0 / norm)).astype(np.float32)
+    ys = (e.cy + np.outer(scales, uy0 / norm)).astype(np.float32)
+    vals = cv2.remap(mono.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=math.nan).astype(np.float64)
+    return vals, ys.astype(np.float64)
 
 
 def annulus_darkness(mono: Image, inner: Ellipse, outer: Ellipse) -> float:
@@ -575,11 +577,7 @@ def pupil_likeness(mono: Image, e: Ellipse, band: tuple[float, float] | None, cf
         return 0.0
     scales = np.arange(0.9, 3.0 + 1e-9, 0.025)
     deg = np.concatenate([np.linspace(-40.0, 40.0, 17), np.linspace(140.0, 220.0, 17)])
-    ux, uy = ellipse_rays(e, deg)
-    xs = (e.cx + np.outer(scales, ux)).astype(np.float32)
-    ys = (e.cy + np.outer(scales, uy)).astype(np.float32)
-    vals = cv2.remap(mono.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=math.nan).astype(np.float64)
+    vals, ys = ray_samples(mono, e, scales, deg)
     if band is not None:
         vals[(ys < band[0]) | (ys > band[1])] = math.nan
     d = 4  # +-0.1 of the scale
