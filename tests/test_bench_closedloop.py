@@ -84,6 +84,17 @@ def test_eye_speeds_and_the_moving_settled_split() -> None:
     assert cl.phases([0.0, 1.9, 2.1], 1.0, acquire_s=0.0) == ["settled", "settled", "moving"]
 
 
+def test_the_arms_approach_after_a_late_acquisition_is_not_scored() -> None:
+    # the arm took its first target in time: the script's acquisition window alone
+    assert cl.scored_from(4.0, 0.6) == 4.0
+    # a pose that stayed ambiguous until the eye turned: the approach after the late first target is left out
+    assert cl.scored_from(4.0, 5.1) == pytest.approx(5.1 + cl.APPROACH_S)
+    assert cl.scored_from(4.0, None) == 4.0  # never acquired: every frame after the window counts (and fails)
+    speeds = [0.0] * 10 + [5.0] * 20 + [0.0] * 20
+    phase_of = cl.phases(speeds, 10.0, acquire_s=cl.scored_from(1.0, 1.5, approach_s=1.0))
+    assert phase_of[:25] == ["acquire"] * 25 and phase_of[25] == "moving"
+
+
 def test_pointing_error_and_distance_by_phase() -> None:
     tr = {0: truth(0), 1: truth(1, tilted(2.0), z=212.0), 2: truth(2, tilted(1.0), z=209.0), 3: truth(3)}
     phase_of = ["acquire", "moving", "moving", "settled"]
@@ -174,7 +185,11 @@ def test_targets_pass_and_fail_per_script() -> None:
     assert bad["gaze_max_deg"]["worst_script"] == "b" and bad["gaze_max_deg"]["limit"] == "<= 3"
     assert not bad["fps_ratio"]["pass"] and bad["fps_ratio"]["worst_script"] == "a"
     assert bad["gaze_p95_deg"]["pass"]
-    assert not cl.check_targets({"a": figures(aim_moving_mean_deg=None)})["aim_moving_mean_deg"]["pass"]
+    # no script has the figure (the blink script alone: no eye motion once the arm has the eye): not applicable,
+    # which the report says rather than "met" or "MISSED"
+    none = cl.check_targets({"a": figures(aim_moving_mean_deg=None)})
+    assert none["aim_moving_mean_deg"]["pass"] is None and none["aim_moving_mean_deg"]["worst"] is None
+    assert "aim_moving_mean_deg n/a (no such frames)" in cl.report({}, none, 210.0)
 
 
 def test_script_choice_and_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
@@ -313,6 +328,7 @@ def test_a_short_run_writes_every_figure(tmp_path: Path, capsys: pytest.CaptureF
     assert all(isinstance(t["pass"], bool) for t in fig["targets"].values())
     s = fig["scripts"]["saccades"]
     assert all(math.isfinite(v) for v in _numbers(fig))
+    assert s["acquired_s"] is not None and 0.0 <= s["acquired_s"] < s["seconds"]
     flat = cl.flat_figures(s)
     assert all(v is not None for v in flat.values()), flat
     assert s["tracking"]["frames"] >= 0.9 * s["frames"] and s["tracking"]["tracked"] >= 0.8 * s["frames"], (

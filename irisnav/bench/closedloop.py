@@ -22,8 +22,10 @@ Per script, from the exact truth of every rendered frame (in the frame of the ca
             enough for the arm (>= its min_confidence 0.5)
   aim       the arm's pointing error (the camera's reversed optical axis against the true gaze normal) and the
             distance (camera to iris centre), split into "moving" (the eye turning faster than --still-deg-s, or
-            up to 0.5 s after) and "settled" (the eye still for more than 1 s); the first 4 s (the arm acquiring
-            the eye) are not scored
+            up to 0.5 s after) and "settled" (the eye still for more than 1 s); the arm's acquisition is not
+            scored: neither the first 4 s nor, if the arm took its first target later (a pose that stays
+            ambiguous until the eye turns: lids bound the sclera box), the 3 s approach after it; when that was
+            is reported ("acquired")
   latency   capture -> eye pose and capture -> arm target (the arm's accepted command on arm/target): from
             capture's trace stamp (the frame rendered and about to be encoded and sent) to the bench receiving it,
             so the rendering is left out; also from the frame's exposure stamp (the arm pose it was rendered from),
@@ -101,6 +103,8 @@ OTHERS = ("capture", "recorder", "router", "bench")
 MOVING_AFTER_S = 0.5
 SETTLED_AFTER_S = 1.0
 STILL_DEG_S = 2.0
+#: the arm's approach after it took its first target: not scored as tracking (its distance and aim close in)
+APPROACH_S = 3.0
 OVER_DEG = 5.0
 #: views closer to head-on than this count as frontal (gaze errors are split by view)
 FRONTAL_VIEW_DEG = 5.0
@@ -369,6 +373,12 @@ def phases(speeds: Sequence[float], fps: float, acquire_s: float, still_deg_s: f
     return out
 
 
+def scored_from(acquire_s: float, acquired_s: float | None, approach_s: float = APPROACH_S) -> float:
+    """When the arm's aim starts to count (script s): after the script's acquisition window ``acquire_s`` and
+    ``approach_s`` after the frame of the arm's first target (``acquired_s``; None: it never took one)."""
+    return acquire_s if acquired_s is None else max(acquire_s, acquired_s + approach_s)
+
+
 def aim(truth: Mapping[int, EyeTruth], phase_of: Sequence[str], phase: str, standoff_mm: float) -> dict[str, Any]:
     """The arm's pointing error (deg) and distance (mm) over the frames in ``phase``."""
     frames = [s for s in sorted(truth) if 0 <= s < len(phase_of) and phase_of[s] == phase]
@@ -455,7 +465,9 @@ def measure(run: ScriptRun, still_deg_s: float = STILL_DEG_S) -> dict[str, Any]:
         targets, eye_rx, target_rx = dict(rec.targets), dict(rec.eye_rx_ns), dict(rec.target_rx_ns)
         t0, t1 = rec.first_truth_s, rec.last_truth_s
     gazes = [scene.gaze(scene.time(i)) for i in range(scene.frames)]
-    phase_of = phases(eye_speeds(gazes, scene.fps), scene.fps, script.acquire_s, still_deg_s)
+    acquired_s = min(targets) / scene.fps if targets else None
+    phase_of = phases(eye_speeds(gazes, scene.fps), scene.fps, scored_from(script.acquire_s, acquired_s),
+                      still_deg_s)
     errors = gaze_errors(truth, eyes)
     blink = {i for i in range(scene.frames) if script.lid_closure(i / scene.fps) > 0.0}
     window_s, cpu_s = cpu_window(run.cpu, t0 or 0.0, t1 or 0.0)
@@ -464,7 +476,7 @@ def measure(run: ScriptRun, still_deg_s: float = STILL_DEG_S) -> dict[str, Any]:
     return {
         "script": script.name, "scenario": scene.name, "seconds": round(script.duration_s, 2),
         "fps_asked": scene.fps, "fps": fps, "fps_ratio": _r(fps / scene.fps) if fps else None,
-        "frames": scene.frames, "tracking": tracking(truth, eyes),
+        "frames": scene.frames, "acquired_s": _r(acquired_s, 2), "tracking": tracking(truth, eyes),
         "gaze_deg": summary(list(errors.values()), OVER_DEG),
         "gaze_by_view_deg": gaze_by_view(truth, errors),
         "gaze_confident_deg": summary([e for q, e in errors.items() if eyes[q].confidence >= MIN_CONFIDENCE], OVER_DEG),
@@ -509,7 +521,8 @@ def meets(value: float | None, comparison: str, limit: float) -> bool | None:
 
 def check_targets(figures: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Per target: its limit, each script's verdict (None: no such frames), the worst figure and where, and
-    ``pass`` (every script with the figure meets it)."""
+    ``pass`` (every script with the figure meets it; None when no script has it: a run of the blink script
+    alone has no eye motion to aim at once the arm has the eye)."""
     out: dict[str, Any] = {}
     for name, (cmp, limit) in TARGETS.items():
         per = {s: flat_figures(f)[name] for s, f in figures.items()}
@@ -517,7 +530,8 @@ def check_targets(figures: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
         worst = (max if cmp == "<=" else min)(known, key=lambda s: known[s]) if known else None
         verdicts = {s: meets(v, cmp, limit) for s, v in per.items()}
         out[name] = {"limit": f"{cmp} {limit:g}", "worst": known[worst] if worst else None, "worst_script": worst,
-                     "per_script": verdicts, "pass": bool(known) and all(v for v in verdicts.values() if v is not None)}
+                     "per_script": verdicts,
+                     "pass": all(v for v in verdicts.values() if v is not None) if known else None}
     return out
 
 
@@ -534,6 +548,9 @@ def _dist(a: Mapping[str, Any]) -> str:
 
 def _pair(lat: Mapping[str, Any], prefix: str = "") -> str:
     return f"{_f(lat[prefix + 'p50'], 1)}/{_f(lat[prefix + 'p99'], 1)}"
+
+
+VERDICT = {True: "met", False: "MISSED", None: "n/a (no such frames)"}
 
 
 def report(figures: Mapping[str, Mapping[str, Any]], targets: Mapping[str, Any], standoff_mm: float) -> str:
@@ -558,12 +575,14 @@ def report(figures: Mapping[str, Mapping[str, Any]], targets: Mapping[str, Any],
     out = table(f"closed loop on eye-motion scripts (capture -> detect -> fit -> pose -> arm sim, camera asked for "
                 f"{fps_asked:g} frames/s), set-point {standoff_mm:g} mm; angles in deg", header, rows)
     out += ("\ngaze = estimate vs truth on tracked frames; aim = camera axis vs true gaze (mov: eye moving or < 0.5 s "
-            "after, settled: still > 1 s; first 4 s not scored); dist = mean ±p95 |distance - set-point|; latency "
+            f"after, settled: still > 1 s; not scored: the first 4 s and {APPROACH_S:g} s after the arm took its "
+            "first target); dist = mean ±p95 |distance - set-point|; latency "
             "from capture's stamp (rendering left out) to the bench; skipped by detect/fit/pose/arm")
     for name, f in figures.items():
         c, lat = f["cpu"], f["latency_eye_ms"]
         stages = ", ".join(f"{s} {_f(c['stage_cores'][s])}" for s in STAGES)
-        extra = [f"arm refused {f['arm_rejected']}"] if f["arm_rejected"] else []
+        extra = [f"acquired at {_f(f['acquired_s'], 1)} s" if f["acquired_s"] is not None else "never acquired"]
+        extra += [f"arm refused {f['arm_rejected']}"] if f["arm_rejected"] else []
         extra += [f"re-enabled {f['reenables']} times"] if f["reenables"] is not None else []
         extra += [f"restarts {f['restarts']}"] if f["restarts"] else []
         views = "; ".join(f"{k} views {v['n']} frames, mean/p95/max {_f(v['mean'], 3)}/{_f(v['p95'], 3)}/"
@@ -583,7 +602,7 @@ def report(figures: Mapping[str, Mapping[str, Any]], targets: Mapping[str, Any],
                 f" ({_f(c['capture_ms_per_frame'], 1)} ms a frame); pipeline {_f(c['pipeline_cores'])} ({stages}); "
                 f"recorder {_f(c['recorder_cores'])}, router {_f(c['router_cores'])}, bench {_f(c['bench_cores'])}; "
                 f"from exposure (rendering in) eye p50/p99 {_pair(lat, 'exposure_')} ms; " + "; ".join(extra))
-    verdicts = [f"{k} {'met' if v['pass'] else 'MISSED'}" + ("" if v["pass"] or v["worst_script"] is None else
+    verdicts = [f"{k} {VERDICT[v['pass']]}" + ("" if v["pass"] is not False or v["worst_script"] is None else
                 f" ({v['worst']:g} in {v['worst_script']})") for k, v in targets.items()]
     return out + "\ntargets: " + ", ".join(verdicts)
 
