@@ -104,6 +104,9 @@ class IrisFit(Message, frozen=True, kw_only=True):
     confidence: float = 0.0
     reason: str = ""
     skipped: int = 0
+    support: float = 0.0
+    """the share of the fit's edge rays around the ellipse that found an inlier edge (0..1): how much of the
+    limbus it saw (lids, a blink, instruments hide the rest, whose shape is then extrapolated); 0: not reported"""
 
     def validate(self) -> None:
         if self.found and self.iris is None:
@@ -112,7 +115,9 @@ class IrisFit(Message, frozen=True, kw_only=True):
             self.iris.validate()
         if self.sclera_center_px is not None:
             check_finite("sclera_center_px", *self.sclera_center_px)
-        check_finite("fit quality", self.residual_px, self.confidence)
+        check_finite("fit quality", self.residual_px, self.confidence, self.support)
+        if not 0.0 <= self.support <= 1.0:
+            raise ValueError(f"support {self.support} is outside [0, 1]")
         check_name("fit reason", self.reason, allow_empty=True)
         if not 0.0 <= self.confidence <= 1.0:
             raise ValueError(f"confidence {self.confidence} is outside [0, 1]")

@@ -127,13 +127,15 @@ def test_a_box_that_misses_one_side_of_a_real_iris_gives_the_limbus() -> None:
 
 def test_an_eye_opening_taller_than_wide_is_fitted_as_the_upright_eye_transposed() -> None:
     """A camera on its side (a temporal approach, an eye camera mounted turned): the lids are left and right of the
-    iris. The fit runs on the crop transposed, so it gives exactly the upright eye's fit, transposed; without that
-    the lid band, the lateral sectors and the box agreement expect lids where there are none. (Exactly up to
-    RANSAC's draws: the rays run the other way round in a mirrored image.)"""
+    iris. The fit runs on the crop transposed, without the eye prior (``turned_eye_prior``), so it gives exactly the
+    upright eye's fit without the prior, transposed; without that the lid band, the lateral sectors and the box
+    agreement expect lids where there are none. (Exactly up to RANSAC's draws: the rays run the other way round in
+    a mirrored image.)"""
     img = eye_image(lids=True)
     box, eye = (108.0, 68.0, 212.0, 172.0), (40.0, 85.0, 280.0, 160.0)
-    cfg = msgspec.structs.replace(CFG, upright_ratio=1.15)  # a camera set up as seeing the eye on its side
-    upright = fit_iris(img, (0, 0), box, eye, cfg)
+    cfg = CFG
+    assert cfg.upright_ratio == 1.15 and not cfg.turned_eye_prior  # the defaults
+    upright = fit_iris(img, (0, 0), box, eye, msgspec.structs.replace(cfg, eye_prior=False))
     assert upright.found and upright.ellipse is not None and is_found(upright.ellipse, truth())
     side = fit_iris(np.ascontiguousarray(np.swapaxes(img, 0, 1)), (0, 0), (box[1], box[0], box[3], box[2]),
                     (eye[1], eye[0], eye[3], eye[2]), cfg)

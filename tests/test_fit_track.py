@@ -148,6 +148,36 @@ def test_a_one_frame_jump_is_lost_not_tracked_until_confirmed() -> None:
     assert node.counters["not_found.unconfirmed_jump"] == 2 and node.counters["track.jumped"] == 1
 
 
+def test_a_fit_that_changed_size_needs_confirming_however_confident() -> None:
+    """An iris keeps its size from frame to frame (its major axis is its distance's): a confident fit 30 % smaller
+    than the track (a pupil or a lid's arc in a blink) is lost for a frame, and taken once the next agrees."""
+    node = FitNode(CFG)
+    for i in range(3):
+        assert _feed(node, eye_image(160.0), _box_at(160.0), i / 30.0, i).found
+    small = eye_image(160.0, r=35.0)
+    first = _feed(node, small, _box_at(160.0, r=35.0), 3 / 30.0, 3)
+    assert first.confidence >= CFG.track_jump_confidence  # it would have been taken at once before
+    assert not first.found and first.reason == "unconfirmed_jump"
+    second = _feed(node, small, _box_at(160.0, r=35.0), 4 / 30.0, 4)
+    assert second.found and second.iris is not None and abs(second.iris.a - 35.0) < 1.0
+    assert node.counters["track.jumped"] == 1
+    # without the size rule the same confident fit is reported at once
+    loose = FitNode(msgspec.structs.replace(CFG, track_size_jump=0.0))
+    for i in range(3):
+        _feed(loose, eye_image(160.0), _box_at(160.0), i / 30.0, i)
+    assert _feed(loose, small, _box_at(160.0, r=35.0), 3 / 30.0, 3).found
+
+
+def test_the_fit_reports_the_share_of_the_limbus_it_saw() -> None:
+    node = FitNode(CFG)
+    full = _feed(node, eye_image(160.0), _box_at(160.0), 0.0)
+    assert full.found and full.support == pytest.approx(full.inliers / CFG.rays) and full.support > 0.9
+    hidden = _feed(FitNode(CFG), eye_image(160.0, lids=True), _box_at(160.0), 0.0)
+    assert hidden.found and hidden.support < full.support - 0.1  # the lids hide its top and bottom
+    lost = _feed(FitNode(CFG), np.full((240, 320, 3), 200, np.uint8), _box_at(160.0), 0.0)
+    assert not lost.found and lost.support == 0.0
+
+
 def test_a_confident_jump_is_followed_at_once() -> None:
     """A clear view's fit (a render, a saccade seen well) is its own confirmation: no frame is lost."""
     node = FitNode(CFG)
@@ -227,7 +257,7 @@ def test_nan_median_is_numpys() -> None:
 
 
 @pytest.mark.parametrize(("field", "value"), [
-    ("track_gate_frac", 0.0), ("track_gate_sigmas", -1.0), ("track_size_gate", math.nan),
+    ("track_gate_frac", 0.0), ("track_gate_sigmas", -1.0), ("track_size_gate", math.nan), ("track_size_jump", -0.1),
     ("track_jump_confidence", 1.5), ("track_confirm_frames", 0), ("track_accel_frac", 0.0),
     ("track_walk_frac", -0.1), ("track_rate_decay_s", 0.0), ("track_noise_frames", 0), ("track_search_frac", 1.0),
     ("track_keep", 0.0), ("track_max_age_s", -1.0), ("eye_width_ratio", -1.0), ("eye_width_sigma", 0.0),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -26,12 +27,14 @@ from services.pose.core import (
     CirclePose,
     Eyeball,
     EyeballParams,
+    axis_sigma_px,
     camera_pose_at,
     centre_biased,
     coin_flip,
     fuse_gaze,
     mirror_normal,
     normal_sigma,
+    relative_support,
     update_eyeball,
     update_residuals,
 )
@@ -85,6 +88,10 @@ def _fit(i: int, T_base_cam: FloatArray, gaze_base: FloatArray, rng: np.random.G
 def _arm_state(i: int, T_base_cam: FloatArray, stamp_ns: int | None = None) -> ArmState:
     return ArmState(header=Header(seq=i, stamp_ns=T0_NS + i * FRAME_NS if stamp_ns is None else stamp_ns),
                     mode="tracking", tcp=pose_to_msg(T_base_cam), camera=pose_to_msg(T_base_cam), connected=True)
+
+
+def msgspec_replace(fit: IrisFit, **changes: object) -> IrisFit:
+    return msgspec.structs.replace(fit, **changes)
 
 
 def _eye(node: PoseNode, fit: IrisFit) -> EyePose:
@@ -355,3 +362,60 @@ def test_the_normals_averaged_against_the_centre_start_anew_with_a_new_centre() 
     for fresh in (update_residuals(s, n, n, 0.02, 1.0, 2.0, c + 2.0, 1.0),  # a new centre
                   update_residuals(s, n, n, 0.02, 0.2, 2.0, c, 1.0)):  # time went back
         assert fresh.sum_w == pytest.approx(2500.0) and not centre_biased(fresh, 0.0, 4.0)
+
+
+def test_a_partly_seen_limbus_knows_its_axes_less_well() -> None:
+    # the share of the limbus seen divides the axis error by its power: half of it, twice squared
+    assert axis_sigma_px(0.5, 100, 0.2, 0.1) == pytest.approx(0.1)
+    assert axis_sigma_px(0.5, 100, 0.2, 0.1, support=0.5, support_power=2.0) == pytest.approx(0.4)
+    assert axis_sigma_px(0.5, 100, 0.2, 0.1, support=0.0, support_power=2.0) == pytest.approx(0.1)  # not reported
+    assert axis_sigma_px(0.5, 100, 0.2, 0.1, support=0.01, support_power=2.0) == pytest.approx(0.1 / 0.04)  # floor
+    assert axis_sigma_px(0.0, 0, 0.2, 0.1, support=0.5, support_power=1.0) == pytest.approx(0.4)  # the default too
+
+
+def _biased_fit(i: int, T_base_cam: FloatArray, gaze_base: FloatArray, normal_base: FloatArray,
+                support: float) -> IrisFit:
+    """The iris where the eye at BALL looking along ``gaze_base`` has it, its ellipse that of a circle facing
+    ``normal_base``: a fit whose normal is off while its centre is right (a lid over the limbus)."""
+    inv = invert(T_base_cam)
+    ball_cam = inv[:3, :3] @ BALL + inv[:3, 3]
+    centre = ball_cam + DEPTH * (inv[:3, :3] @ gaze_base)
+    e = conic_to_ellipse(project_circle_conic(CAM.K, centre, inv[:3, :3] @ normal_base, IRIS_RADIUS_MM))
+    s = CAM.project(ball_cam)[0]
+    return IrisFit(header=Header(seq=i, stamp_ns=T0_NS + i * FRAME_NS, frame_id="cam0"), found=True,
+                   iris=EllipseMsg(*e), confidence=0.9, sclera_center_px=(float(s[0]), float(s[1])), support=support)
+
+
+def test_a_blinks_partial_fit_moves_the_tracked_eyeball_centre_less() -> None:
+    """A lid half over the limbus leaves the fit's minor axis extrapolated: its normal is off by degrees while its
+    edges fit well. The same normal, 4 deg off, teaches the tracked eyeball centre far less when the fit says it
+    saw half the limbus (support 0.5) than when it does not say (0)."""
+    moved = {}
+    for support in (0.0, 0.5):
+        node = _node()
+        g = _gaze(0.0)
+        for i in range(15):  # oblique, changing views: the centre is learnt
+            T = _camera_facing(g, 210.0, 12.0 + 3.0 * math.cos(i / 3.0))
+            node.handle("arm/state", _arm_state(i, T), now_ns=0)
+            _eye(node, msgspec_replace(_fit(i, T, g), support=1.0))
+        assert node._ambiguity is not None and node._ambiguity.eyeball is not None
+        before = node._ambiguity.eyeball.center.copy()
+        T = _camera_facing(g, 210.0, 12.0)
+        node.handle("arm/state", _arm_state(15, T), now_ns=0)
+        _eye(node, _biased_fit(15, T, g, _gaze(4.0), support))
+        assert node._ambiguity is not None and node._ambiguity.eyeball is not None
+        moved[support] = float(np.linalg.norm(node._ambiguity.eyeball.center - before))
+    assert moved[0.0] > 0.01 and moved[0.5] < 0.2 * moved[0.0], moved
+
+
+def test_the_limbus_seen_counts_against_what_the_recent_fits_saw() -> None:
+    rel, state = relative_support(None, 0.9, 0.0, 1.0)
+    assert rel == 1.0 and state == (0.0, 0.9)
+    rel, state = relative_support(state, 0.45, 0.033, 1.0)  # a lid comes over half of it
+    assert rel == pytest.approx(0.45 / (0.45 + 0.45 * math.exp(-0.033)), rel=1e-6) and rel < 0.52
+    for k in range(90):  # a limbus always seen in part (lids over a still eye): it becomes the reference
+        rel, state = relative_support(state, 0.45, 0.066 + k / 30.0, 1.0)
+    assert rel > 0.95
+    assert relative_support(state, 0.0, 5.0, 1.0) == (0.0, state)  # not reported: nothing changes
+    rel, state = relative_support(state, 0.9, 5.1, 1.0)  # a fit that saw more raises the reference at once
+    assert rel == 1.0 and state == (5.1, 0.9)

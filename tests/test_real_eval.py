@@ -39,9 +39,9 @@ def surgery() -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def surgery_quarter() -> dict[str, Any]:
     """The operation seen turned a quarter (a temporal rather than a superior approach): lids and drapes left and
-    right of the iris, with the fit set up for such a camera (``upright_ratio``)."""
+    right of the iris; the fit, by default, runs such an eye opening transposed, without the eye prior."""
     return evaluate_real(REAL / "surgery.json", None, ["val"], progress=False, view=View("quarter"),
-                         fit_config=FitConfig(upright_ratio=1.15))
+                         fit_config=FitConfig())
 
 
 def test_real_photos_validation_floors(photos: dict[str, Any]) -> None:
@@ -95,9 +95,11 @@ def test_real_surgery_turned_a_quarter_validation_floors(surgery_quarter: dict[s
 #: expect lids above and below). Since the fit also tries the box widened to one side and detect's crop is the iris
 #: box grown by 0.5: photos 0.812 / 0.929 / 1.48 px (12-13 found over RANSAC seeds 0-3), mono 0.688 / 0.786 / 1.56
 #: px, surgery 1.000 / 1.000 / 4.5 px, jitter 0.51 px; the quarter-turned block with upright_ratio 0.692 / 1.000.
+#: Since a turned view is fitted without the eye prior and upright_ratio is on by default: the quarter-turned block
+#: 0.962 / 0.962 (25 of 26; the training frames 33 of 34, centre error median 4.5 px against 34 with the prior).
 FLOORS: dict[str, dict[str, float]] = {
     "photos": {"found_rate": 0.68, "precision": 0.84, "centre_err_median_px": 1.6},
     "photos_mono": {"found_rate": 0.62, "precision": 0.66, "centre_err_median_px": 2.6},
     "surgery": {"found_rate": 0.92, "precision": 0.96, "centre_err_median_px": 7.0, "jitter_median_px": 0.65},
-    "surgery_quarter": {"found_rate": 0.6, "precision": 0.9},
+    "surgery_quarter": {"found_rate": 0.85, "precision": 0.9},
 }

@@ -98,6 +98,15 @@ def test_invalid_ellipses_are_rejected_at_decode(bad: EllipseMsg, reason: str) -
         decode(IrisFit, payload, enc)
 
 
+@pytest.mark.parametrize(("support", "reason"), [(1.5, "outside"), (-0.1, "outside"), (math.nan, "non-finite")])
+def test_a_fits_support_is_a_share_of_its_rays(support: float, reason: str) -> None:
+    ok = IrisFit(header=HEADER, found=True, iris=EllipseMsg(1.0, 2.0, 4.0, 3.0, 0.0), support=0.5)
+    assert decode(IrisFit, *encode(ok)).support == 0.5
+    payload, enc = encode(msgspec.structs.replace(ok, support=support))
+    with pytest.raises(Malformed, match=reason):
+        decode(IrisFit, payload, enc)
+
+
 def test_raw_image_size_must_match_data() -> None:
     payload, enc = encode(RawImage(header=HEADER, width=4, height=2, encoding="bgr8", step=12,
                                    data=memoryview(bytes(23))))

@@ -123,6 +123,9 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     confidence is at least this (a clear view: renders 0.8-1, real photos 0.4-0.8); otherwise it is not found
     until track_confirm_frames consecutive fits agree with it (lost rather than wrong)"""
     track_confirm_frames: int = 2
+    track_size_jump: float = 0.15
+    """... and a jump whose major semi-axis differs from the track's by more than this fraction needs that
+    confirmation however confident it is (0: off): the major axis changes only with the eye's distance"""
     track_smoothing: bool = True
     """report the track's filtered ellipse (a Kalman filter whose measurement noise is the fits' own frame-to-frame
     scatter: renders' fits pass through, a partly hidden limbus's is smoothed); False: the fits as they are (the
@@ -171,13 +174,16 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     box_score_range: tuple[float, float] = (0.15, 0.4)
     """the detector's score of the iris box that costs all of the confidence / nothing (see
     ``core.detection_agreement``; low == high turns it off)"""
-    upright_ratio: float = 0.0
-    """set it (1.15) for a camera that sees the eye on its side (a temporal approach under a microscope mounted for a
-    superior one, an eye camera mounted turned): an eye opening (the sclera box) more than this times taller than
-    wide then has its lids left and right, and the fit runs on the crop transposed, as if the eye were upright. Off
-    (0) by default: the detector's eye-region box of an upright eye seen close and head-on is at times taller than
-    wide (the closed loop's renders: 96 x 131 px around an 84 px iris, transposed in 1736 of 1801 frames of the blink
-    script, whose gaze error rose from 0.11-0.21 to 0.26-0.49 deg)"""
+    upright_ratio: float = 1.15
+    """an eye opening (the sclera box) more than this times taller than wide has its lids left and right (a camera
+    that sees the eye on its side: a temporal approach under a microscope mounted for a superior one, an eye camera
+    mounted turned, the closed loop's camera, which sees its rendered eye so), and the fit runs on the crop
+    transposed, as if the eye were upright (0: never)"""
+    turned_eye_prior: bool = False
+    """... with the eye prior (``eye_prior``) there too: off, as measured (the real surgery view turned a quarter:
+    33 of 34 training frames right against 27 of 28 and a centre error median of 4.5 against 34 px; the closed
+    loop's blink script, replayed from a run whose camera saw the eye on its side: gaze error mean 0.26 against
+    0.69 deg, a blink's partial fit having pulled the tracked eyeball centre); upright views keep it"""
     box_grow: float = 1.3
     """a still frame's (or a new track's) fit is tried again in the detector's box grown by this about its centre,
     and that fit is taken if it is a wider boundary around the first (``core._larger_limbus``; 1 = off)"""
@@ -275,6 +281,8 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
              "must be a finite number >= 0"),
             ("track_size_gate", math.isfinite(self.track_size_gate) and self.track_size_gate > 0.0,
              "must be a positive finite number"),
+            ("track_size_jump", math.isfinite(self.track_size_jump) and self.track_size_jump >= 0.0,
+             "must be a finite number >= 0 (0: off)"),
             ("track_jump_confidence", math.isfinite(self.track_jump_confidence)
              and 0.0 <= self.track_jump_confidence <= 1.0, "must be in [0, 1] (0: every jump is reported at once)"),
             ("track_confirm_frames", self.track_confirm_frames >= 1, "must be >= 1 (1: no confirmation)"),

@@ -56,6 +56,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
 import cv2
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -127,6 +128,8 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
         mono, crop = np.ascontiguousarray(mono.T), np.ascontiguousarray(np.swapaxes(crop, 0, 1))
         box, sclera = _transposed_box(box), _transposed_box(sclera)
         prev = None if prev is None else transposed(prev)
+        if not config.turned_eye_prior:
+            config = msgspec.structs.replace(config, eye_prior=False)
     fit = _fit_box(mono, crop, box, sclera, config, prev, previous_confidence)
     if config.box_grow > 1.0 or config.box_extend > 0.0:
         fit = _larger_limbus(fit, mono, crop, box, sclera, config, prev, previous_confidence)
@@ -1150,6 +1153,12 @@ def track_agrees(e: Ellipse, ref: Ellipse, cfg: FitConfig, spread_px: float = 0.
     gate = max(cfg.track_gate_frac * ref.a, cfg.track_gate_sigmas * spread_px)
     return (math.hypot(e.cx - ref.cx, e.cy - ref.cy) <= gate
             and abs((e.a + e.b) / 2.0 / size - 1.0) <= cfg.track_size_gate)
+
+
+def size_jumped(e: Ellipse, ref: Ellipse, cfg: FitConfig) -> bool:
+    """``e``'s major semi-axis differs from ``ref``'s by more than ``track_size_jump`` of it: not the same iris a
+    frame later (the major axis changes only with the eye's distance; a turn of the eye changes the minor one)."""
+    return cfg.track_size_jump > 0 and abs(e.a / max(ref.a, 1e-9) - 1.0) > cfg.track_size_jump
 
 
 def track_spread(track: Track, t_s: float, cfg: FitConfig) -> float:

@@ -3,9 +3,10 @@ every frame (``found=False`` with a reason when there is no iris box, bad input,
 
 A stream's fits are tracked (:class:`services.fit.core.Track`): a fit that agrees with the track's prediction
 updates it and the track's filtered ellipse is reported; one that does not (an eye's jump, or an instrument's
-edge taken for the limbus) is reported at once only if it is confident (``track_jump_confidence``), otherwise
-not found (``unconfirmed_jump``) until ``track_confirm_frames`` consecutive fits agree with it: a lost frame
-rather than a wrong track. Without a recent track (the first frame, or ``track_max_age_s`` after the last fit)
+edge taken for the limbus) is reported at once only if it is confident (``track_jump_confidence``) and of the
+track's size (``track_size_jump``: an iris does not grow or shrink between frames), otherwise not found
+(``unconfirmed_jump``) until ``track_confirm_frames`` consecutive fits agree with it: a lost frame rather than a
+wrong track. Without a recent track (the first frame, or ``track_max_age_s`` after the last fit)
 the fit starts a new one. The track's prediction starts the next frame's search while it is recent."""
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from services.fit.core import (
     Image,
     Track,
     fit_iris,
+    size_jumped,
     track_agrees,
     track_predict,
     track_spread,
@@ -62,7 +64,7 @@ class FitNode:
         result = self._tracked(self._fit(msg), msg.header.stamp_ns * 1e-9)
         self.counters["published.iris"] += 1
         self.counters["found" if result.found else f"not_found.{result.reason}"] += 1
-        return [("iris", _to_message(msg, result))]
+        return [("iris", _to_message(msg, result, self.config.rays))]
 
     def _fit(self, msg: Regions) -> FitResult:
         iris = _first(msg.boxes, IRIS_LABEL)
@@ -121,7 +123,12 @@ class FitNode:
         count = 1
         if self._pending is not None and track_agrees(e, self._pending[0], cfg):
             count = self._pending[2] + 1
-        if track is None or result.confidence >= cfg.track_jump_confidence or count >= cfg.track_confirm_frames:
+        # an iris does not change its size from one frame to the next (its major axis is its distance's: 15 % in
+        # a frame at 30 fps is 1 m/s): a fit that did (a pupil or a lid's arc in a blink, an instrument's edge) is
+        # confirmed by the next frames however confident it is
+        resized = track is not None and size_jumped(e, track_predict(track, t_s, cfg), cfg)
+        confident = result.confidence >= cfg.track_jump_confidence and not resized
+        if track is None or confident or count >= cfg.track_confirm_frames:
             self._track, self._pending, self._track_confidence = track_start(e, t_s), None, result.confidence
             self.counters["track.started" if track is None else "track.jumped"] += 1
             return result
@@ -154,7 +161,7 @@ def _pixels(crop: Crop) -> Image:
     return a if channels == 3 else a[:, :, 0]
 
 
-def _to_message(msg: Regions, r: FitResult) -> IrisFit:
+def _to_message(msg: Regions, r: FitResult, rays: int) -> IrisFit:
     e = r.ellipse if r.found else None
     return IrisFit(
         header=msg.header,
@@ -165,4 +172,5 @@ def _to_message(msg: Regions, r: FitResult) -> IrisFit:
         residual_px=r.residual_px,
         confidence=r.confidence,
         reason=r.reason,
+        support=min(max(r.inliers / rays, 0.0), 1.0) if e is not None and rays > 0 else 0.0,
     )

@@ -45,10 +45,15 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       ``gaze_gate_floor_deg``: the reported normal fuses the ellipse's normal (its expected error follows from how
       well the fit knows the ellipse's axes: from its residual and inlier count, at least
       ``ellipse_axis_floor_px``, or ``ellipse_axis_sigma_px`` when it does not say; largest head-on, see
-      ``core.normal_sigma``) with the direction from the tracked eyeball centre to the iris centre (error from
-      the centre's variance and ``iris_center_sigma_mm``), when they agree within ``gaze_gate_sigmas`` combined
-      sigmas plus ``gaze_gate_floor_deg`` (see ``core.fuse_gaze``); the pose reports the result's expected
-      error as ``gaze_sigma_deg``; a disagreement halves the confidence.
+      ``core.normal_sigma``; divided by the share of the limbus the fit saw, against the most the recent fits
+      saw (their reference decays towards each new fit's over ``support_memory_s``), to the power
+      ``ellipse_support_power``: a blink's lid half over the limbus leaves its shape extrapolated, and one such
+      frame taught the tracked centre enough to hold the closed loop's gaze 3 deg off for 15 s; a limbus always
+      seen in part, lids over a still eye, is biased alike in every frame and keeps its weight) with the
+      direction from the tracked eyeball centre to the iris centre (error from the centre's variance and
+      ``iris_center_sigma_mm``), when they agree within ``gaze_gate_sigmas`` combined sigmas plus
+      ``gaze_gate_floor_deg`` (see ``core.fuse_gaze``); the pose reports the result's expected error as
+      ``gaze_sigma_deg``; a disagreement halves the confidence.
     - ``untrack_unresolved``: where the two disagree and the ellipse's normal is the less sure of them (near
       frontal views: the first frame a lid touches the limbus squashes the ellipse by under a pixel and tilts its
       normal by 5-10 deg), the pose is published untracked (``untracked.gaze_disagree``) rather than the normal
@@ -116,6 +121,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     gaze_fusion: bool = True
     ellipse_axis_sigma_px: float = 0.2
     ellipse_axis_floor_px: float = 0.2
+    ellipse_support_power: float = 2.0
+    support_memory_s: float = 1.0
     iris_center_sigma_mm: float = 0.05
     gaze_gate_sigmas: float = 4.0
     gaze_gate_floor_deg: float = 1.0
@@ -140,7 +147,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         check_numbers(self, positive, lambda v: v > 0, "{name}: {value!r} must be positive")
         check_numbers(self, ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",
                              "eyeball_update_apart_mm", "eyeball_update_step_mm", "eyeball_process_mm2_s",
-                             "gaze_gate_floor_deg"),
+                             "gaze_gate_floor_deg", "ellipse_support_power", "support_memory_s"),
                       lambda v: v >= 0, "{name}: {value!r} must be >= 0")
         check_number("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
                      f"{{name}}: {{value!r}} must exceed iris_radius_mm={self.iris_radius_mm}")
@@ -167,7 +174,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     def eyeball_params(self) -> EyeballParams:
         return EyeballParams(
             process_mm2_s=self.eyeball_process_mm2_s, axis_sigma_px=self.ellipse_axis_sigma_px,
-            axis_floor_px=self.ellipse_axis_floor_px,
+            axis_floor_px=self.ellipse_axis_floor_px, support_power=self.ellipse_support_power,
             center_sigma_mm=self.iris_center_sigma_mm, gate_sigmas=self.gaze_gate_sigmas,
             gate_floor_deg=self.gaze_gate_floor_deg,
         )

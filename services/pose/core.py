@@ -269,6 +269,7 @@ class EyeballParams:
     process_mm2_s: float = 0.001
     axis_sigma_px: float = 0.2
     axis_floor_px: float = 0.2
+    support_power: float = 2.0
     center_sigma_mm: float = 0.05
     gate_sigmas: float = 4.0
     gate_floor_deg: float = 1.0
@@ -354,13 +355,35 @@ class Gaze:
         return self.disagree and self.ellipse_sigma_rad > self.direction_sigma_rad
 
 
-def axis_sigma_px(residual_px: float, inliers: int, default_px: float, floor_px: float) -> float:
+def axis_sigma_px(residual_px: float, inliers: int, default_px: float, floor_px: float, support: float = 0.0,
+                  support_power: float = 0.0, support_floor: float = 0.2) -> float:
     """How well a fit knows its ellipse's semi-axes (px): ``2 residual / sqrt(inliers)`` from the fit's own edge
     residual and inlier count, at least ``floor_px`` (blur, a limbus that is not a perfect circle); ``default_px``
-    when the fit does not say (no inliers or no residual reported)."""
+    when the fit does not say (no inliers or no residual reported). Divided by ``support ** support_power`` (the
+    share of the limbus the fit saw, at least ``support_floor``; 0: not reported, no change): the edge residual
+    says how well the seen arcs fit, not how well they fix the rest -- a lid half over the limbus (a blink), an
+    instrument across it leave the minor axis, and so the tilt, extrapolated."""
     if inliers < 5 or not (math.isfinite(residual_px) and residual_px > 0):
-        return default_px
-    return max(floor_px, 2.0 * residual_px / math.sqrt(inliers))
+        sigma = default_px
+    else:
+        sigma = max(floor_px, 2.0 * residual_px / math.sqrt(inliers))
+    if support > 0.0 and support_power > 0.0:
+        sigma /= max(min(support, 1.0), support_floor) ** support_power
+    return sigma
+
+
+def relative_support(state: tuple[float, float] | None, support: float, t_s: float,
+                     memory_s: float) -> tuple[float, tuple[float, float] | None]:
+    """``support`` against the reference ``state`` = (stamp, share): the most the recent fits saw, which decays
+    towards each new one with time constant ``memory_s``; returns (``support`` / reference, the new state). 0 (not
+    reported) leaves the state and returns 0; a later fit that saw more raises the reference at once."""
+    if support <= 0.0:
+        return 0.0, state
+    if state is None or t_s < state[0]:
+        return 1.0, (t_s, support)
+    fade = math.exp(-max(t_s - state[0], 0.0) / memory_s) if memory_s > 0 else 0.0
+    ref = max(support, support + (state[1] - support) * fade)
+    return support / ref, (t_s, ref)
 
 
 def fuse_gaze(center_cam: FloatArray, normal_cam: FloatArray, a_px: float, ball: Eyeball | None,

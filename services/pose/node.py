@@ -53,6 +53,7 @@ from services.pose.core import (
     paper_pose,
     pose_confidence,
     predict_pose,
+    relative_support,
     temporal_consistency,
     to_camera,
     track_ambiguity,
@@ -117,6 +118,7 @@ class PoseNode:
         self._world: str | None = None  # the frame the history is kept in: "base" or "camera"
         self._disagree_since: float | None = None  # stamp (s) of the first of the unresolved poses in a row
         self._residuals: Residuals | None = None  # the normals against the tracked centre's direction, averaged
+        self._support: tuple[float, float] | None = None  # (stamp s, share of the limbus the recent fits saw)
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         self.counters[f"received.{topic}"] += 1
@@ -206,16 +208,22 @@ class PoseNode:
         history = self._recent_history(t_s)
         ep = self._eyeball_params
         axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
+        # a fit that saw less of the limbus than the recent ones (a blink's lid, an instrument coming over it)
+        # leaves the shape (the tilt) extrapolated while its seen arcs fit well: in the fusion and in what it
+        # teaches the tracked eyeball centre its axes count as known less well (a limbus always seen in part, lids
+        # over a still eye, is biased the same way in every frame: no other frame would do better)
+        sample_axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px,
+                                    self._relative_support(msg.support, t_s), ep.support_power)
         choice, self._ambiguity = track_ambiguity(self._ambiguity, candidates, sclera_und, cam.K, ellipse.a, t_s,
-                                                  self._ambiguity_params, T, axis)
+                                                  self._ambiguity_params, T, sample_axis)
         ball = self._ambiguity.eyeball if cfg.gaze_fusion else None
         depth = self._ambiguity_params.depth_mm
-        gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, axis)
+        gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, sample_axis)
         if self._stale_centre(gaze, t_s) or self._biased_centre(gaze, choice.pose.normal, ball, T, t_s):
             self._ambiguity = replace(self._ambiguity, eyeball=None)
             self.counters["gaze.centre_forgotten"] += 1
             self._residuals, self._disagree_since = None, None
-            gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, None, T, depth, ep, axis)
+            gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, None, T, depth, ep, sample_axis)
         self.counters["gaze.fused"] += gaze.fused
         self.counters["gaze.disagree"] += gaze.disagree
         R = T[:3, :3]
@@ -250,6 +258,12 @@ class PoseNode:
             sclera_center_px=sclera, method=cfg.method, ambiguity=choice.rule,
             gaze_sigma_deg=math.degrees(gaze.sigma_rad),
         )
+
+    def _relative_support(self, support: float, t_s: float) -> float:
+        """``support`` (the share of the limbus this fit saw; 0: not reported) against the most the recent fits saw
+        (``support_memory_s``, see ``core.relative_support``)."""
+        rel, self._support = relative_support(self._support, support, t_s, self.config.support_memory_s)
+        return rel
 
     def _forget_history(self) -> None:
         """A new calibration or world frame: the filter, the ambiguity's tracks and tracked centre, and the
