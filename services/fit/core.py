@@ -34,8 +34,8 @@ limbus: the fit is tried again in the box grown ``box_grow`` times, and widened 
 side where the iris goes on beyond the first fit (:func:`dark_sides`: a box that misses one side of the iris), and
 such a fit is taken when it is a wider boundary
 around the first, with at least ``box_grow_keep`` of its confidence and iris between the two
-(:func:`annulus_darkness`). A camera that sees
-the eye on its side can be set up (``upright_ratio``) to fit an eye opening taller than wide on the crop transposed.
+(:func:`annulus_darkness`). An eye opening taller than wide (``upright_ratio``: a camera that sees the eye on its
+side) is fitted on the crop transposed, as the upright eye, and without the eye prior (``turned_eye_prior``).
 
 A pupil boxed as the iris (a dark iris in a dark photo; a dilated pupil) fits its box and its edge well: the
 confidence falls with its size against the eye opening (:func:`eye_size_agreement`) and with the larger

@@ -116,7 +116,9 @@ class FitNode:
         if not result.found or result.ellipse is None:
             return result
         e = result.ellipse
-        if track is not None and track_agrees(e, track_predict(track, t_s, cfg), cfg, track_spread(track, t_s, cfg)):
+        predicted = None if track is None else track_predict(track, t_s, cfg)
+        if track is not None and predicted is not None and track_agrees(e, predicted, cfg,
+                                                                         track_spread(track, t_s, cfg)):
             self._track = track_update(track, e, t_s, cfg, result.confidence)
             self._pending, self._track_confidence = None, result.confidence
             return replace(result, ellipse=self._track.ellipse) if cfg.track_smoothing else result
@@ -126,7 +128,7 @@ class FitNode:
         # an iris does not change its size from one frame to the next (its major axis is its distance's: 15 % in
         # a frame at 30 fps is 1 m/s): a fit that did (a pupil or a lid's arc in a blink, an instrument's edge) is
         # confirmed by the next frames however confident it is
-        resized = track is not None and size_jumped(e, track_predict(track, t_s, cfg), cfg)
+        resized = predicted is not None and size_jumped(e, predicted, cfg)
         confident = result.confidence >= cfg.track_jump_confidence and not resized
         if track is None or confident or count >= cfg.track_confirm_frames:
             self._track, self._pending, self._track_confidence = track_start(e, t_s), None, result.confidence

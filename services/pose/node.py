@@ -207,23 +207,24 @@ class PoseNode:
             self._forget_history()
         history = self._recent_history(t_s)
         ep = self._eyeball_params
-        axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
         # a fit that saw less of the limbus than the recent ones (a blink's lid, an instrument coming over it)
         # leaves the shape (the tilt) extrapolated while its seen arcs fit well: in the fusion and in what it
         # teaches the tracked eyeball centre its axes count as known less well (a limbus always seen in part, lids
-        # over a still eye, is biased the same way in every frame: no other frame would do better)
-        sample_axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px,
-                                    self._relative_support(msg.support, t_s), ep.support_power)
+        # over a still eye, is biased the same way in every frame: no other frame would do better). Whether the
+        # two gazes are a coin flip is judged on the edges' own error (``plain_axis``)
+        plain_axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
+        axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px,
+                             self._relative_support(msg.support, t_s), ep.support_power)
         choice, self._ambiguity = track_ambiguity(self._ambiguity, candidates, sclera_und, cam.K, ellipse.a, t_s,
-                                                  self._ambiguity_params, T, sample_axis)
+                                                  self._ambiguity_params, T, axis)
         ball = self._ambiguity.eyeball if cfg.gaze_fusion else None
         depth = self._ambiguity_params.depth_mm
-        gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, sample_axis)
+        gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, axis)
         if self._stale_centre(gaze, t_s) or self._biased_centre(gaze, choice.pose.normal, ball, T, t_s):
             self._ambiguity = replace(self._ambiguity, eyeball=None)
             self.counters["gaze.centre_forgotten"] += 1
             self._residuals, self._disagree_since = None, None
-            gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, None, T, depth, ep, sample_axis)
+            gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, None, T, depth, ep, axis)
         self.counters["gaze.fused"] += gaze.fused
         self.counters["gaze.disagree"] += gaze.disagree
         R = T[:3, :3]
@@ -248,7 +249,7 @@ class PoseNode:
             # the tracked centre contradicts the normal, and the normal is the less sure of the two or jumped from
             # the recent poses: two signs that the normal is the odd one out (a lid's or an instrument's mis-fit)
             return self._untracked(msg, msg.iris, sclera, GAZE_DISAGREE)
-        if coin_flip(choice, gaze, candidates[1 - choice.index], ellipse.a, ball, T, depth, ep, axis,
+        if coin_flip(choice, gaze, candidates[1 - choice.index], ellipse.a, ball, T, depth, ep, plain_axis,
                      cfg.min_ambiguity_margin, cfg.frontal_deg):
             return self._untracked(msg, msg.iris, sclera, AMBIGUOUS)  # two far-apart gazes, nothing to tell them
         self.counters["tracked"] += 1
