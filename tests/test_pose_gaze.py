@@ -32,6 +32,7 @@ from services.pose.core import (
     centre_biased,
     coin_flip,
     fuse_gaze,
+    limbus_settled,
     mirror_normal,
     normal_sigma,
     relative_support,
@@ -209,7 +210,8 @@ def test_the_tracked_eyeball_centre_averages_its_samples_and_its_variance_grows_
 def test_new_settings_are_validated_naming_the_key() -> None:
     for key, value in (("camera_pose_max_gap_ms", 0.0), ("ellipse_axis_sigma_px", -1.0),
                        ("eyeball_process_mm2_s", -0.1), ("gaze_gate_sigmas", float("nan")),
-                       ("min_ambiguity_margin", 1.5), ("eyeball_update_step_mm", -1.0)):
+                       ("min_ambiguity_margin", 1.5), ("eyeball_update_step_mm", -1.0),
+                       ("eyeball_update_min_support", 1.5), ("eyeball_update_min_support", -0.1)):
         with pytest.raises(ValueError, match=key):
             PoseConfig(**{key: value}).validate()  # type: ignore[arg-type]
 
@@ -386,13 +388,16 @@ def _biased_fit(i: int, T_base_cam: FloatArray, gaze_base: FloatArray, normal_ba
                    iris=EllipseMsg(*e), confidence=0.9, sclera_center_px=(float(s[0]), float(s[1])), support=support)
 
 
-def test_a_blinks_partial_fit_moves_the_tracked_eyeball_centre_less() -> None:
+def test_a_blinks_partial_fit_moves_the_tracked_eyeball_centre_less_or_not_at_all() -> None:
     """A lid half over the limbus leaves the fit's minor axis extrapolated: its normal is off by degrees while its
-    edges fit well. The same normal, 4 deg off, teaches the tracked eyeball centre far less when the fit says it
-    saw half the limbus (support 0.5) than when it does not say (0)."""
+    edges fit well. A fit that saw markedly less of the limbus than the recent ones (under
+    ``eyeball_update_min_support`` of them: a lid closing or opening) teaches the tracked eyeball centre nothing (in
+    a closed-loop run one such frame after a blink moved it 0.17 mm: a 1 deg gaze error held for the 28 s of
+    fixation that followed); with that rule off, it teaches it far less than a fit that does not say what it saw
+    (support 0), and a fit that saw nearly as much as the recent ones (0.95) still teaches it, a little less."""
     moved = {}
-    for support in (0.0, 0.5):
-        node = _node()
+    for support, rule in ((0.0, 0.9), (0.5, 0.9), (0.95, 0.9), (0.5, 0.0)):
+        node = _node(eyeball_update_min_support=rule)
         g = _gaze(0.0)
         for i in range(15):  # oblique, changing views: the centre is learnt
             T = _camera_facing(g, 210.0, 12.0 + 3.0 * math.cos(i / 3.0))
@@ -404,8 +409,53 @@ def test_a_blinks_partial_fit_moves_the_tracked_eyeball_centre_less() -> None:
         node.handle("arm/state", _arm_state(15, T), now_ns=0)
         _eye(node, _biased_fit(15, T, g, _gaze(4.0), support))
         assert node._ambiguity is not None and node._ambiguity.eyeball is not None
-        moved[support] = float(np.linalg.norm(node._ambiguity.eyeball.center - before))
-    assert moved[0.0] > 0.01 and moved[0.5] < 0.2 * moved[0.0], moved
+        moved[support, rule] = float(np.linalg.norm(node._ambiguity.eyeball.center - before))
+    assert moved[0.0, 0.9] > 0.01 and moved[0.5, 0.9] == 0.0, moved
+    assert 0.0 < moved[0.95, 0.9] < moved[0.0, 0.9], moved
+    assert 0.0 < moved[0.5, 0.0] < 0.2 * moved[0.0, 0.9], moved
+
+
+def test_the_frames_just_after_a_blink_teach_the_tracked_eyeball_centre_nothing() -> None:
+    """A lid reopening biases the fits for a frame or two after it stops visibly cutting the limbus (one that saw
+    98 % of it, its minor axis 0.5 px short, moved the centre 0.27 mm in a closed-loop run: 1.9 deg held for 28 s).
+    Within ``eyeball_update_settle_s`` of a fit that missed the limbus or saw markedly less of it, a fit teaches
+    the centre nothing, however much of the limbus it saw; once the limbus has been seen undisturbed that long,
+    fits teach it again."""
+    moved = {}
+    for settle in (0.25, 0.0):
+        node = _node(eyeball_update_settle_s=settle)
+        g = _gaze(0.0)
+        for i in range(15):  # oblique, changing views: the centre is learnt
+            T = _camera_facing(g, 210.0, 12.0 + 3.0 * math.cos(i / 3.0))
+            node.handle("arm/state", _arm_state(i, T), now_ns=0)
+            _eye(node, msgspec_replace(_fit(i, T, g), support=1.0))
+        assert node._ambiguity is not None and node._ambiguity.eyeball is not None
+        before = node._ambiguity.eyeball.center.copy()
+        closed = IrisFit(header=Header(seq=15, stamp_ns=T0_NS + 15 * FRAME_NS, frame_id="cam0"), found=False,
+                         reason="no_iris_box")
+        assert not _eye(node, closed).tracked
+        T = _camera_facing(g, 210.0, 12.0)
+        node.handle("arm/state", _arm_state(16, T), now_ns=0)
+        _eye(node, _biased_fit(16, T, g, _gaze(4.0), 1.0))  # the lid is off the limbus, the fit still biased
+        assert node._ambiguity is not None and node._ambiguity.eyeball is not None
+        moved[settle] = float(np.linalg.norm(node._ambiguity.eyeball.center - before))
+        if settle:
+            var = node._ambiguity.eyeball.var
+            for i in range(17, 30):  # 0.43 s of undisturbed views: the centre learns again
+                T = _camera_facing(g, 210.0, 12.0 + 3.0 * math.cos(i / 3.0))
+                node.handle("arm/state", _arm_state(i, T), now_ns=0)
+                _eye(node, msgspec_replace(_fit(i, T, g), support=1.0))
+            assert node._ambiguity.eyeball is not None and node._ambiguity.eyeball.var < var
+    assert moved[0.25] == 0.0 and moved[0.0] > 0.01, moved
+
+
+def test_the_limbus_settles_after_a_disturbance() -> None:
+    assert limbus_settled(None, 1.0, False, 0.25) == (True, None)
+    assert limbus_settled(None, 1.0, True, 0.25) == (False, 1.0)
+    assert limbus_settled(1.0, 1.2, False, 0.25) == (False, 1.0)
+    assert limbus_settled(1.0, 1.25, False, 0.25) == (True, 1.0)
+    assert limbus_settled(1.0, 0.5, False, 0.25) == (True, None)  # time went back: anew
+    assert limbus_settled(1.0, 1.1, False, 0.0) == (True, 1.0)
 
 
 def test_the_limbus_seen_counts_against_what_the_recent_fits_saw() -> None:

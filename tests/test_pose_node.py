@@ -213,7 +213,10 @@ def test_bad_sclera_is_ignored_and_counted() -> None:
     assert not pose.tracked and pose.iris is not None and pose.ambiguity == "none"
     assert pose.untracked_reason == "ambiguous"
     assert node.counters["rejected.bad_sclera"] == 1 and node.counters["untracked.ambiguous"] == 1
-    # looking into the camera the two candidates meet and the pick does not matter: tracked without a sclera
+    # looking into the camera the two candidates meet and the pick does not matter: tracked without a sclera (a
+    # fresh node: 33 ms after a 40 deg different gaze the jump alone would make the pose too unsure to track)
+    node = PoseNode()
+    node.handle("camera_info", calibration(), now_ns=0)
     msg = msgspec.structs.replace(fit_for(2, EYEBALL, -EYEBALL / np.linalg.norm(EYEBALL)), sclera_center_px=None)
     assert one_eye(node, msg).tracked
 
@@ -282,7 +285,7 @@ def test_distorted_calibration_undistorts_the_ellipse() -> None:
 
 
 def test_jump_lowers_confidence_and_resets_the_filter() -> None:
-    node = PoseNode(PoseConfig(min_confidence=0.1))  # the gate is off by default
+    node = PoseNode(PoseConfig(min_confidence=0.1))  # above the default gate (0.01)
     node.handle("camera_info", calibration(), now_ns=0)
     n = gaze(10.0, 20.0)
     for seq in range(3):

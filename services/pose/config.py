@@ -37,10 +37,13 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       centre learns from sure choices in oblique views (the two candidates' centres at least
       ``eyeball_update_apart_mm`` apart; not frontal ones, where it decides the pick itself) whose chosen centre
       stayed within ``eyeball_update_step_mm`` (or two of its sigmas) of where its track predicted it (not from a
-      lid closing or opening over the limbus); its variance grows by ``eyeball_process_mm2_s`` per second
-      unobserved (0.001: 0.25 mm in a minute, a head on a rest; 0.005 let the centre's direction loosen to the
-      frontal normal's error in the closed loop's 50 s fixations, and the fusion then followed a lid's mis-fit
-      5-7 deg; a head that does move is caught by ``disagree_forget_s``).
+      lid closing or opening over the limbus), from a fit that saw at least ``eyeball_update_min_support`` of the
+      limbus the recent fits saw (``support_memory_s``; a fit that does not report it counts as seeing all: one
+      frame of a lid reopening, its normal 5 deg off and its edges well fitted, moved the centre 0.17 mm in a
+      closed-loop run and held the gaze 1 deg off for the 28 s of fixation after it); its variance grows by
+      ``eyeball_process_mm2_s`` per second unobserved (0.001: 0.25 mm in a minute, a head on a rest; 0.005 let
+      the centre's direction loosen to the frontal normal's error in the closed loop's 50 s fixations, and the
+      fusion then followed a lid's mis-fit 5-7 deg; a head that does move is caught by ``disagree_forget_s``).
     - ``gaze_fusion`` / ``ellipse_axis_sigma_px`` / ``iris_center_sigma_mm`` / ``gaze_gate_sigmas`` /
       ``gaze_gate_floor_deg``: the reported normal fuses the ellipse's normal (its expected error follows from how
       well the fit knows the ellipse's axes: from its residual and inlier count, at least
@@ -74,9 +77,12 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       ``gaze.centre_forgotten``). A right centre's differences average out. The oblique views that taught the centre
       weigh most, so a centre 1.5 mm off is found out once they have faded, about 3 s into frontal views.
     - ``min_confidence``: a pose less sure than this (fit x ambiguity x consistency x gaze agreement) is published
-      untracked (``untracked.low_confidence``). Off (0) by default: the fit's own gate is calibrated on real
-      images, and the product's other factors fall on real fits that are right (0.1 lost 22 of 25 right
-      surgery frames); the arm applies its own ``min_confidence``.
+      untracked (``untracked.low_confidence``). 0.01 by default: a pose next to no surer than a guess is not
+      reported as tracked (a photo's pupil whose fit changed between two of its frames, at 3e-46; a blink's
+      half-closed lid picking the mirror gaze at 0.002; over the real images in every view, both splits, 7
+      wrong poses of 43 lost against 5 right ones of 524). Higher is not the place: the fit's own gate is
+      calibrated on real images, and the product's other factors fall on real fits that are right (0.05 lost
+      15 right ones, 0.1 lost 22 of 25 right surgery frames); the arm applies its own ``min_confidence``.
     - ``min_ambiguity_margin``: a pick of the two candidates less sure than this (``Choice.margin``, 0 = a coin
       flip, 0.5 = 3 to 1) is published untracked (``untracked.ambiguous``) where the other pick would move the
       reported gaze by ``max(frontal_deg, 3 gaze_sigma_deg)`` or more (``core.other_pick_deg``): with a static eye
@@ -107,7 +113,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     filter_reset_jump_mm: float = 5.0
     filter_reset_jump_deg: float = 20.0
     consistency_mm: float = 2.0
-    min_confidence: float = 0.0
+    min_confidence: float = 0.01
     untrack_unresolved: bool = True
     disagree_forget_s: float = 1.0
     disagree_jump_consistency: float = 0.5
@@ -117,6 +123,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     camera_pose_max_gap_ms: float = 100.0
     eyeball_update_apart_mm: float = 2.0
     eyeball_update_step_mm: float = 1.0
+    eyeball_update_min_support: float = 0.9
+    eyeball_update_settle_s: float = 0.25
     eyeball_process_mm2_s: float = 0.001
     gaze_fusion: bool = True
     ellipse_axis_sigma_px: float = 0.2
@@ -147,7 +155,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         check_numbers(self, positive, lambda v: v > 0, "{name}: {value!r} must be positive")
         check_numbers(self, ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",
                              "eyeball_update_apart_mm", "eyeball_update_step_mm", "eyeball_process_mm2_s",
-                             "gaze_gate_floor_deg", "ellipse_support_power", "support_memory_s"),
+                             "gaze_gate_floor_deg", "ellipse_support_power", "support_memory_s",
+                             "eyeball_update_settle_s"),
                       lambda v: v >= 0, "{name}: {value!r} must be >= 0")
         check_number("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
                      f"{{name}}: {{value!r}} must exceed iris_radius_mm={self.iris_radius_mm}")
@@ -156,6 +165,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
                       "{name}: {value!r} must be positive")
         check_number("disagree_jump_consistency", self.disagree_jump_consistency, lambda v: 0 <= v <= 1,
                      "{name}: {value!r} must be in [0, 1] (0: only the sigmas decide)")
+        check_number("eyeball_update_min_support", self.eyeball_update_min_support, lambda v: 0 <= v <= 1,
+                     "{name}: {value!r} must be in [0, 1] (0: every share of the limbus teaches the centre)")
         check_number("ambiguity_memory", self.ambiguity_memory, lambda v: 0 < v <= 1,
                      "{name}: {value!r} must be in (0, 1]")
         check_number("min_ambiguity_margin", self.min_ambiguity_margin, lambda v: 0 <= v <= 1,

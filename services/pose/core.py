@@ -386,6 +386,21 @@ def relative_support(state: tuple[float, float] | None, support: float, t_s: flo
     return support / ref, (t_s, ref)
 
 
+def limbus_settled(disturbed_s: float | None, t_s: float, disturbed: bool,
+                   settle_s: float) -> tuple[bool, float | None]:
+    """Whether the limbus has been seen undisturbed for ``settle_s`` up to this frame at ``t_s``: no fit missing it
+    and none seeing markedly less of it than the recent ones (``disturbed``: the caller's test) since
+    ``disturbed_s``, the last time one did (None: never). Returns (settled, the new ``disturbed_s``). A blink's lid
+    biases the fits for a few frames around the ones it visibly cuts (in a closed-loop run the frame after a lid
+    reopened saw 98 % of the limbus, its minor axis 0.5 px short: a 7 deg tilt in a head-on view). A time that went
+    back starts anew."""
+    if disturbed:
+        return False, t_s
+    if disturbed_s is None or t_s < disturbed_s:
+        return True, None
+    return t_s - disturbed_s >= settle_s, disturbed_s
+
+
 def fuse_gaze(center_cam: FloatArray, normal_cam: FloatArray, a_px: float, ball: Eyeball | None,
               T_world_cam: FloatArray, depth_mm: float, p: EyeballParams, axis_px: float | None = None) -> Gaze:
     """The ellipse's normal fused with the direction from the tracked eyeball centre to the iris centre, by their
@@ -588,7 +603,8 @@ class AmbiguityParams:
     candidates' centres are more than ``eyeball_update_apart_mm`` apart, so that an unsure stretch -- a frontal
     crossing -- cannot drag it after the wrong track, and the chosen candidate's centre stayed where its track
     predicted it, within ``eyeball_update_step_mm`` or two of its own sigmas: a lid half over the limbus, a
-    mis-fit, a wrong track that moves while the eye turns teach it nothing) gains up to this much log-odds
+    mis-fit, a wrong track that moves while the eye turns teach it nothing; nor does a frame given with ``learn``
+    false: a lid still moving over the limbus, see :func:`limbus_settled`) gains up to this much log-odds
     per frame (``eyeball_sigma_mm`` the spread of a candidate's centre about the tracked one). It decides near
     frontal views, where a sclera box
     off by a few pixels points to the wrong candidate, and is clipped below ``evidence_clip`` so that a
@@ -634,8 +650,8 @@ class AmbiguityState:
 
 def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera_center_px: tuple[float, float] | None,
                     K: FloatArray, a_px: float, t_s: float, p: AmbiguityParams,
-                    T_world_cam: FloatArray | None = None, axis_px: float | None = None
-                    ) -> tuple[Choice, AmbiguityState]:
+                    T_world_cam: FloatArray | None = None, axis_px: float | None = None,
+                    learn: bool = True) -> tuple[Choice, AmbiguityState]:
     """Resolve the two-fold ambiguity over time: a sequential test between the two solution tracks.
 
     Each frame's candidates are matched to the two tracks by their implied eyeball centres (in the world frame,
@@ -716,8 +732,8 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     choice = Choice(candidates[index], index, rule, math.tanh(abs(log_odds) / 2.0), separation)
     axis = p.ball.axis_sigma_px if axis_px is None else axis_px
     step = None if predicted is None else float(np.linalg.norm(eyeballs[index] - predicted[index]))
-    ball = update_eyeball(ball, _eyeball_sample(candidates, eyeballs, index, log_odds, a_px, axis, t_s, p, step),
-                          t_s, p.ball)
+    sample = _eyeball_sample(candidates, eyeballs, index, log_odds, a_px, axis, t_s, p, step) if learn else None
+    ball = update_eyeball(ball, sample, t_s, p.ball)
     return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, rates, ball)
 
 

@@ -50,6 +50,7 @@ from services.pose.core import (
     fuse_gaze,
     gaze_confidence,
     implied_eyeball_center,
+    limbus_settled,
     paper_pose,
     pose_confidence,
     predict_pose,
@@ -119,6 +120,7 @@ class PoseNode:
         self._disagree_since: float | None = None  # stamp (s) of the first of the unresolved poses in a row
         self._residuals: Residuals | None = None  # the normals against the tracked centre's direction, averaged
         self._support: tuple[float, float] | None = None  # (stamp s, share of the limbus the recent fits saw)
+        self._disturbed_s: float | None = None  # when a fit last missed the limbus or saw markedly less of it
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         self.counters[f"received.{topic}"] += 1
@@ -175,6 +177,7 @@ class PoseNode:
     def _eye_pose(self, msg: IrisFit) -> EyePose:
         sclera = self._sclera(msg)
         if not msg.found or msg.iris is None:
+            self._disturbed_s = msg.header.stamp_ns * 1e-9
             return self._untracked(msg, None, sclera, "not_found")
         try:
             ellipse = _checked_ellipse(msg.iris)
@@ -213,10 +216,14 @@ class PoseNode:
         # over a still eye, is biased the same way in every frame: no other frame would do better). Whether the
         # two gazes are a coin flip is judged on the edges' own error (``plain_axis``)
         plain_axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
-        axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px,
-                             self._relative_support(msg.support, t_s), ep.support_power)
+        support = self._relative_support(msg.support, t_s)
+        axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px, support,
+                             ep.support_power)
+        # what it teaches the tracked eyeball centre waits until the limbus is seen undisturbed again
+        disturbed = 0.0 < support < cfg.eyeball_update_min_support
+        settled, self._disturbed_s = limbus_settled(self._disturbed_s, t_s, disturbed, cfg.eyeball_update_settle_s)
         choice, self._ambiguity = track_ambiguity(self._ambiguity, candidates, sclera_und, cam.K, ellipse.a, t_s,
-                                                  self._ambiguity_params, T, axis)
+                                                  self._ambiguity_params, T, axis, settled)
         ball = self._ambiguity.eyeball if cfg.gaze_fusion else None
         depth = self._ambiguity_params.depth_mm
         gaze = fuse_gaze(choice.pose.center, choice.pose.normal, ellipse.a, ball, T, depth, ep, axis)
