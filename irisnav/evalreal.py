@@ -87,6 +87,7 @@ class Tracker:
         self.det_cfg = DetectConfig(model=model or "")
         self.detector: Detector = open_detector(self.det_cfg)
         self.fit_cfg = config or FitConfig()
+        self.K: tuple[float, ...] | None = None  # the last run's camera matrix (row-major)
 
     def graph(self) -> InprocGraph:
         return InprocGraph([
@@ -104,6 +105,7 @@ class Tracker:
                 h, w = img.shape[:2]
                 f = focal_scale * w
                 cal = calibration_of(w, h, f, f, (w - 1) / 2.0, (h - 1) / 2.0)
+                self.K = cal.K
                 capture = CaptureNode(CaptureConfig(source="images:eval", stamp="media"), cal)
                 graph = self.graph()
             assert graph is not None
@@ -138,15 +140,27 @@ def score_photos(ann: AnnotationSet, entries: list[Entry], tracker: Tracker, foc
     return out
 
 
+def _projected(eye: EyePose, K: tuple[float, ...] | None) -> tuple[float, float] | None:
+    """The pose's (filtered) iris centre in the image, through the camera matrix ``K`` (row-major)."""
+    if K is None or eye.center_mm is None or eye.center_mm[2] <= 0:
+        return None
+    x, y, z = eye.center_mm
+    return K[0] * x / z + K[1] * y / z + K[2], K[4] * y / z + K[5]
+
+
 def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker: Tracker,
-                   bar: Progress | None, view: View = AS_IS) -> tuple[list[Scored], list[float]]:
-    """Track the whole sequence; score its annotated frames; the tracked centre's frame-to-frame moves."""
+                   bar: Progress | None, view: View = AS_IS,
+                   pose_moves: list[float] | None = None) -> tuple[list[Scored], list[float]]:
+    """Track the whole sequence; score its annotated frames; the tracked centre's frame-to-frame moves (the fit's
+    ellipse centre; ``pose_moves``, when given, gets those of the pose's filtered centre projected into the image:
+    what the arm follows)."""
     spec = ann.sequences[name]
     files = ann.sequence_frames(name)
     want = {e.frame: e for e in entries}
     scored: list[Scored] = []
     moves: list[float] = []
     prev: EyePose | None = None
+    prev_c: tuple[float, float] | None = None
 
     def frames() -> Iterable[np.ndarray]:
         for i, f in enumerate(files):
@@ -164,6 +178,10 @@ def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker:
             prev = eye
         else:
             prev = None
+        c = _projected(eye, tracker.K) if eye is not None and eye.tracked else None
+        if pose_moves is not None and c is not None and prev_c is not None:
+            pose_moves.append(math.hypot(c[0] - prev_c[0], c[1] - prev_c[1]))
+        prev_c = c
         if idx in want:
             scored.append(score_eye(want[idx], eye))
     return scored, moves
@@ -279,14 +297,16 @@ def evaluate_real(path: Path, model: str | None, splits: Sequence[str], photo_fo
             all_scored += sc
     for name in seqs:
         ents = [e for e in checked if e.sequence == name]
-        sc, moves = score_sequence(ann, name, ents, tracker, bar, view)
+        pose_moves: list[float] = []
+        sc, moves = score_sequence(ann, name, ents, tracker, bar, view, pose_moves)
         all_scored += sc
         for split in splits:
             part = [s for s in sc if s.entry.split == split]
             if part:
                 out[f"{name}/{split}{tag}"] = figures(part, moves if len(splits) == 1 else None)
         out[f"{name}/sequence{tag}"] = {"frames": len(ann.sequence_frames(name)),
-                                   "jitter_px": figures(sc, moves)["jitter_px"]}
+                                        "jitter_px": figures(sc, moves)["jitter_px"],
+                                        "pose_jitter_px": figures(sc, pose_moves)["jitter_px"]}
     if bar:
         bar.close()
     if sheet is not None:

@@ -276,7 +276,8 @@ def main_real(args: argparse.Namespace) -> int:
                         HEADERS, rows_of(f)))
             for name, v in f.items():
                 if "/sequence" in name:
-                    print(f"{name}: {v['frames']} frames, tracked-centre jitter {v['jitter_px']}")
+                    print(f"{name}: {v['frames']} frames, tracked-centre jitter {v['jitter_px']} (the fit's ellipse); "
+                          f"{v['pose_jitter_px']} (the pose's filtered centre in the image, which the arm follows)")
             for label, sheet in sheets:
                 print(f"overlay sheet{label}: {sheet}")
             if args.seeds > 1:

@@ -66,6 +66,10 @@ def test_real_surgery_validation_floors(surgery: dict[str, Any]) -> None:
     assert val["centre_err_px"]["median"] <= FLOORS["surgery"]["centre_err_median_px"], val
     jitter = surgery["surgery-cataract/sequence"]["jitter_px"]
     assert jitter["median"] is not None and jitter["median"] <= FLOORS["surgery"]["jitter_median_px"], jitter
+    # what the arm follows, the pose's filtered centre, is steadier than the fit's ellipse
+    pose = surgery["surgery-cataract/sequence"]["pose_jitter_px"]
+    assert pose["median"] is not None and pose["median"] <= FLOORS["surgery"]["pose_jitter_median_px"], pose
+    assert pose["median"] < jitter["median"] and pose["pairs"] >= 150, (pose, jitter)
 
 
 def test_real_surgery_turned_a_quarter_validation_floors(surgery_quarter: dict[str, Any]) -> None:
@@ -97,9 +101,13 @@ def test_real_surgery_turned_a_quarter_validation_floors(surgery_quarter: dict[s
 #: px, surgery 1.000 / 1.000 / 4.5 px, jitter 0.51 px; the quarter-turned block with upright_ratio 0.692 / 1.000.
 #: Since a turned view is fitted without the eye prior and upright_ratio is on by default: the quarter-turned block
 #: 0.962 / 0.962 (25 of 26; the training frames 33 of 34, centre error median 4.5 px against 34 with the prior).
+#: Since the pose publishes a pose under 0.01 confidence untracked: photos 0.812 / 1.000 / 1.53 px (james2_r's
+#: pupil, at 3e-46, lost), mono 0.688 / 0.846 / 1.49 px; the pose's filtered centre's jitter 0.386 px (the fit's
+#: ellipse 0.508).
 FLOORS: dict[str, dict[str, float]] = {
-    "photos": {"found_rate": 0.68, "precision": 0.84, "centre_err_median_px": 1.6},
-    "photos_mono": {"found_rate": 0.62, "precision": 0.66, "centre_err_median_px": 2.6},
-    "surgery": {"found_rate": 0.92, "precision": 0.96, "centre_err_median_px": 7.0, "jitter_median_px": 0.65},
+    "photos": {"found_rate": 0.75, "precision": 0.92, "centre_err_median_px": 1.7},
+    "photos_mono": {"found_rate": 0.62, "precision": 0.76, "centre_err_median_px": 2.6},
+    "surgery": {"found_rate": 0.92, "precision": 0.96, "centre_err_median_px": 7.0, "jitter_median_px": 0.65,
+                "pose_jitter_median_px": 0.45},
     "surgery_quarter": {"found_rate": 0.85, "precision": 0.9},
 }

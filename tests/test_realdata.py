@@ -187,3 +187,17 @@ def test_eval_real_scores_the_iris_of_a_pose_whose_gaze_alone_is_in_doubt() -> N
     with pytest.raises(ValueError, match="untracked_reason"):
         EyePose(header=header, tracked=True, center_mm=(0.0, 0.0, 100.0), normal=(0.0, 0.0, -1.0),
                 untracked_reason="ambiguous").validate()
+
+
+def test_the_pose_centre_is_projected_through_the_camera_matrix() -> None:
+    from irisnav.evalreal import _projected
+
+    K = (1000.0, 0.0, 320.0, 0.0, 1000.0, 240.0, 0.0, 0.0, 1.0)
+    eye = EyePose(header=Header(seq=0, stamp_ns=0), tracked=True, center_mm=(10.0, -5.0, 100.0),
+                  normal=(0.0, 0.0, -1.0), confidence=0.9)
+    u, v = _projected(eye, K) or (math.nan, math.nan)
+    assert (u, v) == pytest.approx((420.0, 190.0))
+    assert _projected(eye, None) is None
+    behind = EyePose(header=Header(seq=0, stamp_ns=0), tracked=True, center_mm=(0.0, 0.0, -1.0),
+                     normal=(0.0, 0.0, -1.0), confidence=0.9)
+    assert _projected(behind, K) is None
