@@ -388,6 +388,22 @@ def _biased_fit(i: int, T_base_cam: FloatArray, gaze_base: FloatArray, normal_ba
                    iris=EllipseMsg(*e), confidence=0.9, sclera_center_px=(float(s[0]), float(s[1])), support=support)
 
 
+def _oblique_views(node: PoseNode, g: FloatArray, frames: range) -> None:
+    """Oblique, changing views of the eye looking along ``g`` (12 +- 3 deg off its axis), each fit seeing all of
+    the limbus: what the tracked eyeball centre learns from."""
+    for i in frames:
+        T = _camera_facing(g, 210.0, 12.0 + 3.0 * math.cos(i / 3.0))
+        node.handle("arm/state", _arm_state(i, T), now_ns=0)
+        _eye(node, msgspec_replace(_fit(i, T, g), support=1.0))
+
+
+def _learnt_centre(node: PoseNode, g: FloatArray) -> FloatArray:
+    """15 oblique views (the centre is learnt); the tracked centre then."""
+    _oblique_views(node, g, range(15))
+    assert node._ambiguity is not None and node._ambiguity.eyeball is not None
+    return node._ambiguity.eyeball.center.copy()
+
+
 def test_a_blinks_partial_fit_moves_the_tracked_eyeball_centre_less_or_not_at_all() -> None:
     """A lid half over the limbus leaves the fit's minor axis extrapolated: its normal is off by degrees while its
     edges fit well. A fit that saw markedly less of the limbus than the recent ones (under
@@ -399,12 +415,7 @@ def test_a_blinks_partial_fit_moves_the_tracked_eyeball_centre_less_or_not_at_al
     for support, rule in ((0.0, 0.9), (0.5, 0.9), (0.95, 0.9), (0.5, 0.0)):
         node = _node(eyeball_update_min_support=rule)
         g = _gaze(0.0)
-        for i in range(15):  # oblique, changing views: the centre is learnt
-            T = _camera_facing(g, 210.0, 12.0 + 3.0 * math.cos(i / 3.0))
-            node.handle("arm/state", _arm_state(i, T), now_ns=0)
-            _eye(node, msgspec_replace(_fit(i, T, g), support=1.0))
-        assert node._ambiguity is not None and node._ambiguity.eyeball is not None
-        before = node._ambiguity.eyeball.center.copy()
+        before = _learnt_centre(node, g)
         T = _camera_facing(g, 210.0, 12.0)
         node.handle("arm/state", _arm_state(15, T), now_ns=0)
         _eye(node, _biased_fit(15, T, g, _gaze(4.0), support))
@@ -425,12 +436,7 @@ def test_the_frames_just_after_a_blink_teach_the_tracked_eyeball_centre_nothing(
     for settle in (0.25, 0.0):
         node = _node(eyeball_update_settle_s=settle)
         g = _gaze(0.0)
-        for i in range(15):  # oblique, changing views: the centre is learnt
-            T = _camera_facing(g, 210.0, 12.0 + 3.0 * math.cos(i / 3.0))
-            node.handle("arm/state", _arm_state(i, T), now_ns=0)
-            _eye(node, msgspec_replace(_fit(i, T, g), support=1.0))
-        assert node._ambiguity is not None and node._ambiguity.eyeball is not None
-        before = node._ambiguity.eyeball.center.copy()
+        before = _learnt_centre(node, g)
         closed = IrisFit(header=Header(seq=15, stamp_ns=T0_NS + 15 * FRAME_NS, frame_id="cam0"), found=False,
                          reason="no_iris_box")
         assert not _eye(node, closed).tracked
@@ -441,10 +447,7 @@ def test_the_frames_just_after_a_blink_teach_the_tracked_eyeball_centre_nothing(
         moved[settle] = float(np.linalg.norm(node._ambiguity.eyeball.center - before))
         if settle:
             var = node._ambiguity.eyeball.var
-            for i in range(17, 30):  # 0.43 s of undisturbed views: the centre learns again
-                T = _camera_facing(g, 210.0, 12.0 + 3.0 * math.cos(i / 3.0))
-                node.handle("arm/state", _arm_state(i, T), now_ns=0)
-                _eye(node, msgspec_replace(_fit(i, T, g), support=1.0))
+            _oblique_views(node, g, range(17, 30))  # 0.43 s of undisturbed views: the centre learns again
             assert node._ambiguity.eyeball is not None and node._ambiguity.eyeball.var < var
     assert moved[0.25] == 0.0 and moved[0.0] > 0.01, moved
 
