@@ -40,7 +40,10 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       lid closing or opening over the limbus), from a fit that saw at least ``eyeball_update_min_support`` of the
       limbus the recent fits saw (``support_memory_s``; a fit that does not report it counts as seeing all: one
       frame of a lid reopening, its normal 5 deg off and its edges well fitted, moved the centre 0.17 mm in a
-      closed-loop run and held the gaze 1 deg off for the 28 s of fixation after it); its variance grows by
+      closed-loop run and held the gaze 1 deg off for the 28 s of fixation after it), and not within
+      ``eyeball_update_settle_s`` of such a fit or of one that missed the limbus (the lid biases the fits for a
+      frame or two beyond those it visibly cuts: one that saw 98 % of the limbus, its minor axis 0.5 px short,
+      moved the centre 0.27 mm; ``core.limbus_settled``); its variance grows by
       ``eyeball_process_mm2_s`` per second unobserved (0.001: 0.25 mm in a minute, a head on a rest; 0.005 let
       the centre's direction loosen to the frontal normal's error in the closed loop's 50 s fixations, and the
       fusion then followed a lid's mis-fit 5-7 deg; a head that does move is caught by ``disagree_forget_s``).
