@@ -367,9 +367,15 @@ def axis_sigma_px(residual_px: float, inliers: int, default_px: float, floor_px:
         sigma = default_px
     else:
         sigma = max(floor_px, 2.0 * residual_px / math.sqrt(inliers))
+    return partly_seen_sigma(sigma, support, support_power, support_floor)
+
+
+def partly_seen_sigma(sigma_px: float, support: float, support_power: float, support_floor: float = 0.2) -> float:
+    """An axis error ``sigma_px`` divided by ``support ** support_power`` (the share of the limbus the fit saw, at
+    least ``support_floor``; 0: not reported, unchanged): see :func:`axis_sigma_px`."""
     if support > 0.0 and support_power > 0.0:
-        sigma /= max(min(support, 1.0), support_floor) ** support_power
-    return sigma
+        return sigma_px / max(min(support, 1.0), support_floor) ** support_power
+    return sigma_px
 
 
 def relative_support(state: tuple[float, float] | None, support: float, t_s: float,

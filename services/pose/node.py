@@ -52,6 +52,7 @@ from services.pose.core import (
     implied_eyeball_center,
     limbus_settled,
     paper_pose,
+    partly_seen_sigma,
     pose_confidence,
     predict_pose,
     relative_support,
@@ -176,8 +177,9 @@ class PoseNode:
 
     def _eye_pose(self, msg: IrisFit) -> EyePose:
         sclera = self._sclera(msg)
-        if not msg.found or msg.iris is None:
-            self._disturbed_s = msg.header.stamp_ns * 1e-9
+        if not msg.found or msg.iris is None:  # a limbus not seen: what follows waits until it settles
+            _, self._disturbed_s = limbus_settled(self._disturbed_s, msg.header.stamp_ns * 1e-9, True,
+                                                  self.config.eyeball_update_settle_s)
             return self._untracked(msg, None, sclera, "not_found")
         try:
             ellipse = _checked_ellipse(msg.iris)
@@ -217,8 +219,7 @@ class PoseNode:
         # two gazes are a coin flip is judged on the edges' own error (``plain_axis``)
         plain_axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px)
         support = self._relative_support(msg.support, t_s)
-        axis = axis_sigma_px(msg.residual_px, msg.inliers, ep.axis_sigma_px, ep.axis_floor_px, support,
-                             ep.support_power)
+        axis = partly_seen_sigma(plain_axis, support, ep.support_power)
         # what it teaches the tracked eyeball centre waits until the limbus is seen undisturbed again
         disturbed = 0.0 < support < cfg.eyeball_update_min_support
         settled, self._disturbed_s = limbus_settled(self._disturbed_s, t_s, disturbed, cfg.eyeball_update_settle_s)
