@@ -13,6 +13,7 @@ from services.detect.core import (
     check_output,
     choose_eye,
     class_ids,
+    crop_margin,
     decode_end2end,
     decode_yolov5,
     decode_yolov8,
@@ -172,6 +173,18 @@ def test_crop_grows_iris_box_within_sclera_and_image() -> None:
     assert eye_region_crop((150, 150), iris, None, 0.5) == (80, 80, 150, 150)
     assert eye_region_crop((640, 480), None, sclera, 0.5) == (60, 110, 220, 130)
     assert eye_region_crop((640, 480), None, None, 0.5) is None
+
+
+def test_the_crop_is_wider_around_an_iris_box_that_may_hold_a_pupil() -> None:
+    iris = det(0, 0.9, 100, 100, 120, 120)  # 20 px
+    eye = det(1, 0.9, 30, 90, 190, 130)  # 160 px: 8 iris boxes wide, more than an eye opening is (a pupil's box)
+    assert crop_margin(iris, eye, 0.5, 1.5, 3.4) == 1.5
+    assert crop_margin(iris, det(1, 0.9, 70, 90, 130, 130), 0.5, 1.5, 3.4) == 0.5  # 3 boxes wide: an iris' box
+    assert crop_margin(iris, None, 0.5, 1.5, 3.4) == 0.5
+    assert crop_margin(None, eye, 0.5, 1.5, 3.4) == 0.5
+    assert crop_margin(iris, eye, 2.0, 1.5, 3.4) == 2.0  # never narrower than the usual margin
+    # the limbus around that pupil (up to 3.4 of the box across) fits in the crop, which the eye box still cuts
+    assert eye_region_crop((640, 480), iris, eye, crop_margin(iris, eye, 0.5, 1.5, 3.4)) == (70, 90, 150, 130)
 
 
 def test_zoom_window_only_for_a_small_or_missing_iris() -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,7 +22,16 @@ from numpy.typing import NDArray
 
 from services.common.geometry import Ellipse
 from services.fit.config import FitConfig
-from services.fit.core import BoxPx, FitInputError, FitResult, dark_sides, fit_iris, grown_boxes, plain_fit
+from services.fit.core import (
+    BoxPx,
+    FitInputError,
+    FitResult,
+    dark_sides,
+    fit_iris,
+    grown_boxes,
+    plain_fit,
+    pupil_boxes,
+)
 from services.sim.appearance import IRIS_COLORS, Light, Look, ShadowBand
 from services.sim.scenes import Scene, get_scene
 from services.sim.truth import Truth
@@ -398,6 +406,18 @@ def test_the_larger_limbus_is_looked_for_in_the_box_grown_and_widened_to_either_
     assert grown_boxes(box, (400, 600), msgspec.structs.replace(cfg, box_extend=0.0), tracked=False) == [grown]
 
 
+def test_a_box_that_may_hold_a_pupil_is_grown_about_its_centre_and_only_then() -> None:
+    cfg = msgspec.structs.replace(FitConfig(), pupil_box_grow=(2.0, 3.0), pupil_box_eye_ratio=3.4)
+    box = (100.0, 50.0, 120.0, 66.0)  # 20 x 16: grown as a square of its longer side
+    eye = (40.0, 40.0, 180.0, 80.0)  # the eye opening 7 times as wide: a pupil's box, perhaps
+    assert pupil_boxes(box, eye, (400, 600), cfg) == [pytest.approx((90.0, 38.0, 130.0, 78.0)),
+                                                      pytest.approx((80.0, 28.0, 140.0, 88.0))]
+    assert pupil_boxes(box, (40.0, 40.0, 108.0, 80.0), (400, 600), cfg) == []  # 3.4 times: an iris' box
+    assert pupil_boxes(box, None, (400, 600), cfg) == []  # no eye opening to judge it by
+    assert pupil_boxes(box, eye, (400, 600), msgspec.structs.replace(cfg, pupil_box_grow=())) == []  # off
+    assert pupil_boxes(box, eye, (60, 125), cfg)[1] == pytest.approx((80.0, 28.0, 124.0, 59.0))  # cut to the image
+
+
 def test_a_boundary_inside_the_iris_has_iris_beyond_it_on_the_side_it_leaves_out() -> None:
     img = np.full((200, 300), 210, np.uint8)  # sclera
     cv2.circle(img, (150, 100), 50, 70, -1)  # the iris
@@ -417,7 +437,10 @@ def test_config_defaults_validate_and_bad_fields_are_named() -> None:
                          ("whiteness_range", (0.9, 0.7)), ("search_shrink", 0.0), ("min_inliers", 500),
                          ("box_grow", 0.8), ("box_grow_min_ratio", 0.9), ("box_grow_darkness", math.nan),
                          ("box_extend", -0.1), ("box_extend", 1.5), ("box_extend_side_darkness", 2.0),
-                         ("upright_ratio", 0.5), ("upright_ratio", -1.0)]:
+                         ("upright_ratio", 0.5), ("upright_ratio", -1.0), ("pupil_box_grow", (2.0, 0.9)),
+                         ("pupil_box_grow", (math.inf,)), ("pupil_box_eye_ratio", 0.0),
+                         ("pupil_box_centre_frac", -0.1), ("pupil_box_min_eye_ratio", math.nan),
+                         ("pupil_box_darkness", 1.5)]:
         with pytest.raises(ValueError, match=field):
             msgspec.structs.replace(FitConfig(), **{field: value}).validate()
     with pytest.raises(msgspec.ValidationError):
@@ -427,20 +450,33 @@ def test_config_defaults_validate_and_bad_fields_are_named() -> None:
 # ----------------------------------------------------------------------------------- timing
 
 
-def test_fit_time_per_frame(paper1080: list[Shot], paper360: list[Shot]) -> None:
-    """Budget: <= 5 ms per video frame for an ~80 px radius iris on one core, where the fit starts from the track
-    (``irisnav bench pipeline`` measures it; asserted loosely here, as other jobs share this machine; process time,
-    median of the frames). A still frame (or a new track) also looks for a larger limbus in the grown and the widened
-    boxes, each another fit: up to 4 fits, 14-18 ms measured."""
+def test_a_video_frame_refines_only_from_its_track_and_a_still_frame_a_few_starts(
+        paper1080: list[Shot], paper360: list[Shot], monkeypatch: pytest.MonkeyPatch) -> None:
+    """The cost of a fit, counted in refinements (each is the bulk of a fit's time; ``irisnav bench pipeline`` times
+    them: fit p50 8.9 ms at 1080p, detect's crop included): a video frame refines the track's prediction alone and
+    stops there (no other start, no grown box to search again); a still frame (or a new track) tries the paper's
+    coarse ellipse and the box's and looks for a larger limbus in the grown and the widened boxes."""
+    import services.fit.core as fit_core
+
+    calls: list[bool] = []
+    refine = fit_core._refine
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        calls.append(True)
+        return refine(*args, **kwargs)
+
+    monkeypatch.setattr(fit_core, "_refine", counted)
     for frames in (paper1080, paper360):
         still, video = [], []
         for s in frames:
-            t0 = time.process_time()
+            calls.clear()
             first = fit(s)
-            still.append(time.process_time() - t0)
+            still.append(len(calls))
             assert first.found and first.ellipse is not None
-            t0 = time.process_time()
-            fit_iris(s.crop, s.offset, s.iris_box, s.sclera_box, CFG, first.ellipse, first.confidence)
-            video.append(time.process_time() - t0)
-        assert float(np.median(video)) <= 0.015, video
-        assert float(np.median(still)) <= 0.04, still
+            calls.clear()
+            again = fit_iris(s.crop, s.offset, s.iris_box, s.sclera_box, CFG, first.ellipse, first.confidence)
+            video.append(len(calls))
+            assert again.found
+        assert max(video) <= 2, video  # the track's start, in the box and at most in the grown box
+        assert float(np.median(video)) == 1, video
+        assert 2 <= float(np.median(still)) <= 4, still  # 2-3 now

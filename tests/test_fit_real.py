@@ -98,6 +98,31 @@ def test_a_box_around_part_of_a_real_iris_gives_the_limbus_not_a_boundary_inside
     assert counts[CFG.box_grow] >= counts[1.0] + 4, counts
 
 
+def test_a_box_around_the_pupil_of_a_real_eye_gives_the_limbus_around_it() -> None:
+    """A dark-brown iris' pupil is the crisper dark blob, and the detector boxes it (the real validation photos of
+    one person: all four). Boxes of 0.4 of the annotated iris about its centre, the annotated eye box as the sclera
+    box: the fit in the box finds the pupil, or nothing; in the boxes grown by ``pupil_box_grow``, the limbus."""
+    ann = load_annotations(REAL / "photos.json")
+    counts = {}
+    for grow in ((), CFG.pupil_box_grow):
+        cfg = msgspec.structs.replace(CFG, pupil_box_grow=grow)
+        found = wrong = 0
+        for e in ann.entries:
+            if e.split != "train" or e.limbus is None or e.eye_box is None:
+                continue
+            img = read_image(ann.resolve(e.image))
+            r = 0.4 * (e.limbus.a + e.limbus.b) / 2.0
+            f = fit_iris(img, (0, 0), (e.limbus.cx - r, e.limbus.cy - r, e.limbus.cx + r, e.limbus.cy + r),
+                         e.eye_box, cfg)
+            right = f.found and f.ellipse is not None and is_found(f.ellipse, e.limbus)
+            found += right
+            wrong += f.found and not right
+        counts[grow] = (found, wrong)
+    assert counts[()][0] == 0, counts  # the pupil, or nothing: never the limbus
+    assert counts[CFG.pupil_box_grow][0] >= 14, counts  # of 20 (16 now)
+    assert counts[CFG.pupil_box_grow][1] <= counts[()][1], counts  # no more wrong ones (3 and 3)
+
+
 def test_a_box_that_misses_one_side_of_a_real_iris_gives_the_limbus() -> None:
     """The detector's box beside a highlight or around the darker part of an unseen iris misses a side of it, which
     a box grown about its centre does not reach: the fit is also tried in the box widened to one side

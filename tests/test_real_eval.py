@@ -104,9 +104,12 @@ def test_real_surgery_turned_a_quarter_validation_floors(surgery_quarter: dict[s
 #: Since the pose publishes a pose under 0.01 confidence untracked: photos 0.812 / 1.000 / 1.53 px (james2_r's
 #: pupil, at 3e-46, lost), mono 0.688 / 0.846 / 1.49 px; the pose's filtered centre's jitter 0.386 px (the fit's
 #: ellipse 0.508).
+#: Since fit looks for the limbus around a box that may hold a pupil (pupil_box_grow; detect's crop wider then): photos
+#: 0.938 / 1.000 / 1.59 px (james1_l and james2_l found; 13-15 found, 0-1 wrong over seeds 0-3), mono 0.688 / 0.917 /
+#: 1.41 px (11-13 found, 0-1 wrong); surgery unchanged.
 FLOORS: dict[str, dict[str, float]] = {
-    "photos": {"found_rate": 0.75, "precision": 0.92, "centre_err_median_px": 1.7},
-    "photos_mono": {"found_rate": 0.62, "precision": 0.76, "centre_err_median_px": 2.6},
+    "photos": {"found_rate": 0.8, "precision": 0.92, "centre_err_median_px": 1.7},
+    "photos_mono": {"found_rate": 0.62, "precision": 0.84, "centre_err_median_px": 2.6},
     "surgery": {"found_rate": 0.92, "precision": 0.96, "centre_err_median_px": 7.0, "jitter_median_px": 0.65,
                 "pose_jitter_median_px": 0.45},
     "surgery_quarter": {"found_rate": 0.85, "precision": 0.9},

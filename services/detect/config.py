@@ -7,6 +7,7 @@ from pathlib import Path
 
 import msgspec
 
+from services.common.anatomy import EYE_OPENING_MAX_IRIS_RATIO
 from services.common.settings import check_numbers
 
 SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "irisnav_yolo.onnx"
@@ -25,6 +26,11 @@ class DetectConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     eyes it was not trained on the detector's iris box often misses a side of the iris (on the real validation
     photos its width is 0.91 of the annotated box's, median, 0.42 at p10): 0.35 left the limbus of such an iris at
     or beyond the crop's edge, where fit could not find it"""
+    pupil_crop_margin: float = 1.5
+    """... and by this when the iris box may hold the pupil (the eye-region box is more than pupil_crop_eye_ratio
+    times as wide: a dark-brown iris' pupil is the crisper dark blob, and a detector that has not seen such eyes
+    boxes it): the limbus around it can be 3.4 times the box (fit looks for it there)"""
+    pupil_crop_eye_ratio: float = EYE_OPENING_MAX_IRIS_RATIO
     keep_all: bool = False
     default_imgsz: int = 640
     zoom: bool = True
@@ -47,6 +53,10 @@ class DetectConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             raise bad("max_detections", "must be >= 1")
         if not (math.isfinite(self.crop_margin) and 0.0 <= self.crop_margin <= 5.0):
             raise bad("crop_margin", "must lie in [0, 5] (a fraction of the iris box size)")
+        if not (math.isfinite(self.pupil_crop_margin) and 0.0 <= self.pupil_crop_margin <= 5.0):
+            raise bad("pupil_crop_margin", "must lie in [0, 5] (a fraction of the iris box size)")
+        if not (math.isfinite(self.pupil_crop_eye_ratio) and self.pupil_crop_eye_ratio > 0.0):
+            raise bad("pupil_crop_eye_ratio", "must be a positive number (eye-region box widths per iris box width)")
         if not (math.isfinite(self.zoom_min_iris_px) and self.zoom_min_iris_px > 0):
             raise bad("zoom_min_iris_px", "must be a positive number (input pixels)")
         if not (math.isfinite(self.zoom_window) and 1.0 <= self.zoom_window <= 4.0):

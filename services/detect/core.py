@@ -387,6 +387,15 @@ def shifted(dets: Sequence[Detection], dx: float, dy: float) -> list[Detection]:
     return [Detection(d.class_id, d.score, d.x0 + dx, d.y0 + dy, d.x1 + dx, d.y1 + dy) for d in dets]
 
 
+def crop_margin(iris: Detection | None, sclera: Detection | None, margin: float, pupil_margin: float,
+                pupil_eye_ratio: float) -> float:
+    """The crop's margin: ``margin``, or ``pupil_margin`` if larger when the iris box may hold a pupil (the sclera
+    box is more than ``pupil_eye_ratio`` times as wide as it)."""
+    if iris is None or sclera is None or sclera.size[0] <= pupil_eye_ratio * iris.size[0]:
+        return margin
+    return max(margin, pupil_margin)
+
+
 def eye_region_crop(frame_size: tuple[int, int], iris: Detection | None, sclera: Detection | None,
                     margin: float) -> tuple[int, int, int, int] | None:
     """The rectangle (x0, y0, x1, y1), integer, end-exclusive, that fit receives.

@@ -12,7 +12,15 @@ from numpy.typing import NDArray
 from schemas import Box, CameraCalibration, CompressedImage, Crop, Message, RawImage, Regions
 from services.common.images import BadFrame, image_to_bgr, is_mono
 from services.detect.config import DetectConfig
-from services.detect.core import Detection, Detector, choose_eye, eye_region_crop, shifted, zoom_window
+from services.detect.core import (
+    Detection,
+    Detector,
+    choose_eye,
+    crop_margin,
+    eye_region_crop,
+    shifted,
+    zoom_window,
+)
 
 log = logging.getLogger("irisnav.detect")
 
@@ -116,7 +124,9 @@ class DetectNode:
         if self.config.keep_all:
             chosen += [x for x in dets if x not in chosen]
         h, w = img.shape[:2]
-        rect = eye_region_crop((w, h), iris, sclera, self.config.crop_margin)
+        cfg = self.config
+        margin = crop_margin(iris, sclera, cfg.crop_margin, cfg.pupil_crop_margin, cfg.pupil_crop_eye_ratio)
+        rect = eye_region_crop((w, h), iris, sclera, margin)
         crop = None
         if rect is not None:
             x0, y0, x1, y1 = rect

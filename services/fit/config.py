@@ -6,6 +6,8 @@ import math
 
 import msgspec
 
+from services.common.anatomy import EYE_OPENING_MAX_IRIS_RATIO
+
 
 class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """The paper's coarse step, the sub-pixel limbus refinement, the eye prior, acceptance.
@@ -158,7 +160,7 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """least median (outside - inside) / outside of the image just outside (1.1-1.25) and inside (0.75-0.9 of
     the way from the centre) the inlier edges: the iris is darker than the sclera around it, even over-exposed;
     an eyeball's silhouette is not"""
-    eye_width_ratio: float = 3.4
+    eye_width_ratio: float = EYE_OPENING_MAX_IRIS_RATIO
     """pupil check: an eye opening (the sclera box's width) up to this many iris diameters wide costs nothing
     (adult eyes: 2.2-3; the real training split: at most 3.3); wider ones lower the confidence (0 = off)"""
     eye_width_sigma: float = 0.4
@@ -204,6 +206,23 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     box_grow_darkness: float = 0.5
     """... and what lies between the two at least this dark (``core.annulus_darkness``: 1 as dark as the iris inside
     the first, 0 as bright as what is outside the second)"""
+    pupil_box_grow: tuple[float, ...] = (2.0, 2.7, 3.4)
+    """a box that may hold the pupil rather than the iris (the eye opening, the sclera box, is more than
+    ``pupil_box_eye_ratio`` times as wide: a dark-brown iris' pupil is the crisper dark blob, and a detector that has
+    not seen such eyes boxes it) is tried again grown by each of these about its centre (a pupil is 0.2-0.7 of the
+    iris), and that fit is taken with the checks of ``box_grow`` and those below (empty: never). The real validation
+    photos: 2 of a dark-brown-eyed person's 4 found against none"""
+    pupil_box_eye_ratio: float = EYE_OPENING_MAX_IRIS_RATIO
+    """... (see services.common.anatomy; detect's crop is wider then: DetectConfig.pupil_crop_margin)"""
+    pupil_box_centre_frac: float = 0.25
+    """... and a fit whose centre is within this share of its mean radius from the first fit's (a pupil lies near the
+    iris' centre: 0.1-0.17 of the radius on the real photos, lids shifting the limbus fit)"""
+    pupil_box_min_eye_ratio: float = 1.5
+    """... and a fit at least this many times narrower than the eye opening (the sclera box; the real photos'
+    annotated irises: 2.1-3.3): a larger boundary found around a limbus is the eye opening itself"""
+    pupil_box_darkness: float = 0.25
+    """... with this least darkness of what lies between (``box_grow_darkness``'s measure, against the dark inside
+    of a pupil: a dark-brown iris between pupil and limbus measures 0.4, sclera beyond a limbus below 0)"""
     min_inliers: int = 16
     min_inlier_fraction: float = 0.2
     """least (whiteness-weighted) inlier support as a fraction of the rays"""
@@ -273,6 +292,16 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             ("box_grow_min_ratio", math.isfinite(self.box_grow_min_ratio) and self.box_grow_min_ratio >= 1.0,
              "must be a finite number >= 1"),
             ("box_grow_darkness", math.isfinite(self.box_grow_darkness) and self.box_grow_darkness <= 1.0,
+             "must be a finite number <= 1"),
+            ("pupil_box_grow", all(math.isfinite(g) and 1.0 < g <= 4.0 for g in self.pupil_box_grow),
+             "must be factors in (1, 4] (empty: off)"),
+            ("pupil_box_eye_ratio", math.isfinite(self.pupil_box_eye_ratio) and self.pupil_box_eye_ratio > 0.0,
+             "must be a positive finite number"),
+            ("pupil_box_centre_frac", math.isfinite(self.pupil_box_centre_frac) and self.pupil_box_centre_frac > 0.0,
+             "must be a positive finite number"),
+            ("pupil_box_min_eye_ratio", math.isfinite(self.pupil_box_min_eye_ratio)
+             and self.pupil_box_min_eye_ratio >= 0.0, "must be a finite number >= 0 (0: off)"),
+            ("pupil_box_darkness", math.isfinite(self.pupil_box_darkness) and self.pupil_box_darkness <= 1.0,
              "must be a finite number <= 1"),
             ("upright_ratio", math.isfinite(self.upright_ratio) and (self.upright_ratio == 0.0
                                                                      or self.upright_ratio >= 1.0),

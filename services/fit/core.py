@@ -131,7 +131,7 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
         if not config.turned_eye_prior:
             config = msgspec.structs.replace(config, eye_prior=False)
     fit = _fit_box(mono, crop, box, sclera, config, prev, previous_confidence)
-    if config.box_grow > 1.0 or config.box_extend > 0.0:
+    if config.box_grow > 1.0 or config.box_extend > 0.0 or config.pupil_box_grow:
         fit = _larger_limbus(fit, mono, crop, box, sclera, config, prev, previous_confidence)
     if turned and fit.ellipse is not None:
         fit = replace(fit, ellipse=transposed(fit.ellipse))
@@ -170,9 +170,10 @@ def _fit_box(mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None, cfg: Fi
 
 def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera: BoxPx | None,
                    cfg: FitConfig, previous: Ellipse | None, previous_confidence: float) -> FitResult:
-    """The fit in a larger box (:func:`grown_boxes`: ``box`` grown about its centre, widened to one side), when it
-    finds a wider boundary around ``fit`` with iris between the two, and at least ``box_grow_keep`` x its
-    confidence: the limbus is the outermost iris edge. Of several such fits, the most confident.
+    """The fit in a larger box (:func:`grown_boxes`: ``box`` grown about its centre, widened to one side; and
+    :func:`pupil_boxes` if ``box`` may hold a pupil), when it finds a wider boundary around ``fit`` with iris between
+    the two, and at least ``box_grow_keep`` x its confidence: the limbus is the outermost iris edge. Of several such
+    fits, the most confident. Around a pupil the limbus must be concentric with it and narrower than the eye opening.
 
     A detector's box around an eye it has not seen is often too small -- a part of the iris beside a highlight,
     the pupil and the iris around it -- and the fit in it takes a boundary inside the limbus (one side on the
@@ -180,14 +181,15 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
     if not fit.found or fit.ellipse is None:
         return fit
     e = fit.ellipse
+    tracked = previous is not None
     re = (e.a + e.b) / 2.0
     if previous is not None and half_extents(previous)[0] < cfg.box_grow_min_ratio * half_extents(e)[0]:
         return fit  # the track is no larger boundary: its fit in the grown box is the first fit again
     best = fit
-    tracked = previous is not None
     # the widened boxes are for a new track only: the side to widen to is measured only then
     sides = (False, False) if tracked or cfg.box_extend <= 0 else dark_sides(mono, e, cfg.box_extend_side_darkness)
-    for grown in grown_boxes(box, mono.shape, cfg, tracked, sides):
+    pupil = pupil_boxes(box, sclera, mono.shape, cfg)
+    for grown in grown_boxes(box, mono.shape, cfg, tracked, sides) + pupil:
         # with a track, only its start: the track is the larger boundary if it was taken a frame ago, and otherwise
         # the fit in the grown box would search all over again on every frame of a video
         alt = _fit_box(mono, crop, grown, sclera, cfg, previous, previous_confidence, track_only=tracked)
@@ -200,11 +202,31 @@ def _larger_limbus(fit: FitResult, mono: Image, crop: Image, box: BoxPx, sclera:
             # the same boundary, a smaller one, one beside it rather than around it, or one only taller (lids and
             # lashes above and below the iris: a too-small box leaves out a side of the iris, which lids never hide)
             continue
-        if annulus_darkness(mono, e, g) < cfg.box_grow_darkness:
+        around_pupil = grown in pupil
+        if around_pupil and (math.hypot(g.cx - e.cx, g.cy - e.cy) > cfg.pupil_box_centre_frac * rg or (
+                sclera is not None and sclera[2] - sclera[0] < cfg.pupil_box_min_eye_ratio * 2 * half_extents(g)[0])):
+            continue  # not around the pupil (which sits near the iris' centre), or the eye opening itself
+        # between a pupil and the limbus lies iris, which a dark pupil makes look only half as dark
+        if annulus_darkness(mono, e, g) < (cfg.pupil_box_darkness if around_pupil else cfg.box_grow_darkness):
             continue  # what lies between them is not iris: the larger one runs over sclera, an instrument
         if best is fit or alt.confidence > best.confidence:
             best = alt
     return best
+
+
+def pupil_boxes(box: BoxPx, sclera: BoxPx | None, shape: tuple[int, ...], cfg: FitConfig) -> list[BoxPx]:
+    """The boxes a limbus around a boxed pupil is looked for in: ``box`` grown by each of ``pupil_box_grow`` about
+    its centre, cut to the image; only where the box may hold a pupil: the eye opening (``sclera``) is more than
+    ``pupil_box_eye_ratio`` times as wide as it (an iris is at most about 3 times narrower than the eye opening).
+    With a track too (only its start is refined in them: cheap): the detector boxes that pupil on every frame."""
+    bw = box[2] - box[0]
+    if not cfg.pupil_box_grow or sclera is None or sclera[2] - sclera[0] <= cfg.pupil_box_eye_ratio * bw:
+        return []
+    cx, cy = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
+    half = max(bw, box[3] - box[1]) / 2.0
+    h, w = shape[:2]
+    return [(max(cx - g * half, 0.0), max(cy - g * half, 0.0), min(cx + g * half, w - 1.0), min(cy + g * half, h - 1.0))
+            for g in cfg.pupil_box_grow]
 
 
 def grown_boxes(box: BoxPx, shape: tuple[int, ...], cfg: FitConfig, tracked: bool,
