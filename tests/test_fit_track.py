@@ -231,16 +231,21 @@ def test_a_ring_inside_a_ring_is_a_pupil() -> None:
     assert pupil_likeness(mono, t, None, CFG) == 0.0  # sclera beyond the limbus: no ring
 
 
-def test_a_pupil_boxed_as_the_iris_is_not_found() -> None:
+def test_a_pupil_boxed_as_the_iris_gives_the_limbus_around_it_or_is_lost() -> None:
     """The detector boxes a dark iris's pupil (the real "james" photos): the pupil fills its box and is well
-    supported, but it is 7 times narrower than the eye and the limbus rings it: lost, not tracked."""
+    supported, but it is 7 times narrower than the eye and the limbus rings it. In the box grown about it
+    (``pupil_box_grow``) the fit finds that limbus; without those boxes the pupil is lost, not tracked."""
     img = eye_image()
     t = truth()
     sclera = (20.0, 50.0, 300.0, 190.0)
     pupil_box = (t.cx - 20.0, t.cy - 20.0, t.cx + 20.0, t.cy + 20.0)
-    res = fit_iris(img, (0, 0), pupil_box, sclera, CFG)
+    res = fit_iris(img, (0, 0), pupil_box, sclera, msgspec.structs.replace(CFG, pupil_box_grow=()))
     assert not res.found and res.confidence < CFG.min_confidence
     assert res.ellipse is not None and res.ellipse.a < 25.0  # it was the pupil
+    around = fit_iris(img, (0, 0), pupil_box, sclera, CFG)
+    assert around.found and around.ellipse is not None
+    assert math.hypot(around.ellipse.cx - t.cx, around.ellipse.cy - t.cy) < 0.5
+    assert abs(around.ellipse.a - t.a) < 0.5 and abs(around.ellipse.b - t.b) < 0.5
     right = fit_iris(img, (0, 0), _box_at(160.0), sclera, CFG)
     assert right.found and right.confidence > 0.5 and right.ellipse is not None
     assert math.hypot(right.ellipse.cx - t.cx, right.ellipse.cy - t.cy) < 0.5
