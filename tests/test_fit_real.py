@@ -4,6 +4,7 @@ candidates, the lid band that keeps lid margins out, the confidence gate, and a 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -11,11 +12,12 @@ import msgspec
 import numpy as np
 import pytest
 
-from irisnav.realdata import is_found, load_annotations, read_image
+from irisnav.realdata import Entry, is_found, load_annotations, read_image
 from schemas import Box, Crop, Header, IrisFit, Regions
 from services.common.geometry import Ellipse
 from services.fit.config import FitConfig
 from services.fit.core import (
+    BoxPx,
     annulus_darkness,
     box_agreement,
     detection_agreement,
@@ -77,47 +79,49 @@ def test_a_box_around_part_of_a_real_iris_gives_the_limbus_not_a_boundary_inside
     """A detector's box around an eye it has not seen is often too small and off to one side (the real validation
     photos: median width 0.91 of the iris'); the fit in it takes a boundary inside the limbus, which fits that box
     better. The fit in the box grown by ``box_grow`` finds the larger boundary around it, with iris between."""
-    ann = load_annotations(REAL / "photos.json")
-    counts = {}
-    for grow in (1.0, CFG.box_grow):
-        cfg = msgspec.structs.replace(CFG, box_grow=grow, box_extend=CFG.box_extend if grow > 1.0 else 0.0)
-        found = 0
-        for e in ann.entries:
-            if e.split != "train" or e.limbus is None or e.iris_box is None:
-                continue
-            img = read_image(ann.resolve(e.image))
-            b = e.iris_box
-            w, h = b[2] - b[0], b[3] - b[1]
-            cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
-            for dx in (-0.12, 0.12):  # 0.8 of the iris box, 0.12 of its width to one side
-                box = (cx + (dx - 0.4) * w, cy - 0.4 * h, cx + (dx + 0.4) * w, cy + 0.4 * h)
-                f = fit_iris(img, (0, 0), box, e.eye_box, cfg)
-                found += f.found and f.ellipse is not None and is_found(f.ellipse, e.limbus)
-        counts[grow] = found
+    def part_of_the_iris(e: Entry) -> list[BoxPx]:
+        assert e.iris_box is not None
+        b = e.iris_box
+        w, h = b[2] - b[0], b[3] - b[1]
+        cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+        # 0.8 of the iris box, 0.12 of its width to one side
+        return [(cx + (dx - 0.4) * w, cy - 0.4 * h, cx + (dx + 0.4) * w, cy + 0.4 * h) for dx in (-0.12, 0.12)]
+
+    counts = {grow: right_and_wrong(msgspec.structs.replace(CFG, box_grow=grow, box_extend=CFG.box_extend
+                                                            if grow > 1.0 else 0.0), part_of_the_iris)[0]
+              for grow in (1.0, CFG.box_grow)}
     assert counts[CFG.box_grow] >= 28, counts  # of 40 (23 without the grown box)
     assert counts[CFG.box_grow] >= counts[1.0] + 4, counts
+
+
+def right_and_wrong(cfg: FitConfig, boxes: Callable[[Entry], list[BoxPx]]) -> tuple[int, int]:
+    """Fits on the training photos in ``boxes(entry)`` with the annotated eye box as the sclera box: how many are
+    right (the found rule against the annotated limbus) and how many found but wrong."""
+    ann = load_annotations(REAL / "photos.json")
+    right = wrong = 0
+    for e in ann.entries:
+        if e.split != "train" or e.limbus is None or e.iris_box is None or e.eye_box is None:
+            continue
+        img = read_image(ann.resolve(e.image))
+        for box in boxes(e):
+            f = fit_iris(img, (0, 0), box, e.eye_box, cfg)
+            ok = f.found and f.ellipse is not None and is_found(f.ellipse, e.limbus)
+            right += ok
+            wrong += f.found and not ok
+    return right, wrong
 
 
 def test_a_box_around_the_pupil_of_a_real_eye_gives_the_limbus_around_it() -> None:
     """A dark-brown iris' pupil is the crisper dark blob, and the detector boxes it (the real validation photos of
     one person: all four). Boxes of 0.4 of the annotated iris about its centre, the annotated eye box as the sclera
     box: the fit in the box finds the pupil, or nothing; in the boxes grown by ``pupil_box_grow``, the limbus."""
-    ann = load_annotations(REAL / "photos.json")
-    counts = {}
-    for grow in ((), CFG.pupil_box_grow):
-        cfg = msgspec.structs.replace(CFG, pupil_box_grow=grow)
-        found = wrong = 0
-        for e in ann.entries:
-            if e.split != "train" or e.limbus is None or e.eye_box is None:
-                continue
-            img = read_image(ann.resolve(e.image))
-            r = 0.4 * (e.limbus.a + e.limbus.b) / 2.0
-            f = fit_iris(img, (0, 0), (e.limbus.cx - r, e.limbus.cy - r, e.limbus.cx + r, e.limbus.cy + r),
-                         e.eye_box, cfg)
-            right = f.found and f.ellipse is not None and is_found(f.ellipse, e.limbus)
-            found += right
-            wrong += f.found and not right
-        counts[grow] = (found, wrong)
+    def pupil(e: Entry) -> list[BoxPx]:
+        assert e.limbus is not None
+        r = 0.4 * (e.limbus.a + e.limbus.b) / 2.0
+        return [(e.limbus.cx - r, e.limbus.cy - r, e.limbus.cx + r, e.limbus.cy + r)]
+
+    counts = {grow: right_and_wrong(msgspec.structs.replace(CFG, pupil_box_grow=grow), pupil)
+              for grow in ((), CFG.pupil_box_grow)}
     assert counts[()][0] == 0, counts  # the pupil, or nothing: never the limbus
     assert counts[CFG.pupil_box_grow][0] >= 14, counts  # of 20 (16 now)
     assert counts[CFG.pupil_box_grow][1] <= counts[()][1], counts  # no more wrong ones (3 and 3)
@@ -127,24 +131,15 @@ def test_a_box_that_misses_one_side_of_a_real_iris_gives_the_limbus() -> None:
     """The detector's box beside a highlight or around the darker part of an unseen iris misses a side of it, which
     a box grown about its centre does not reach: the fit is also tried in the box widened to one side
     (``box_extend``). Boxes missing 0.3 of the annotated iris box's width, on one side, then the other."""
-    ann = load_annotations(REAL / "photos.json")
-    counts = {}
-    for extend in (0.0, CFG.box_extend):
-        cfg = msgspec.structs.replace(CFG, box_extend=extend)
-        found = wrong = 0
-        for e in ann.entries:
-            if e.split != "train" or e.limbus is None or e.iris_box is None:
-                continue
-            img = read_image(ann.resolve(e.image))
-            x0, y0, x1, y1 = e.iris_box
-            w, h = x1 - x0, y1 - y0
-            top, bottom = y0 + 0.05 * h, y1 - 0.05 * h
-            for box in ((x0 + 0.3 * w, top, x1, bottom), (x0, top, x1 - 0.3 * w, bottom)):
-                f = fit_iris(img, (0, 0), box, e.eye_box, cfg)
-                right = f.found and f.ellipse is not None and is_found(f.ellipse, e.limbus)
-                found += right
-                wrong += f.found and not right
-        counts[extend] = (found, wrong)
+    def one_side_missed(e: Entry) -> list[BoxPx]:
+        assert e.iris_box is not None
+        x0, y0, x1, y1 = e.iris_box
+        w, h = x1 - x0, y1 - y0
+        top, bottom = y0 + 0.05 * h, y1 - 0.05 * h
+        return [(x0 + 0.3 * w, top, x1, bottom), (x0, top, x1 - 0.3 * w, bottom)]
+
+    counts = {extend: right_and_wrong(msgspec.structs.replace(CFG, box_extend=extend), one_side_missed)
+              for extend in (0.0, CFG.box_extend)}
     assert counts[CFG.box_extend][0] >= 25, counts  # of 40 (27 now, 21 without the widened boxes)
     assert counts[CFG.box_extend][0] >= counts[0.0][0] + 4, counts
     assert counts[CFG.box_extend][1] <= counts[0.0][1], counts  # and fewer wrong ones (8 against 14)
