@@ -211,7 +211,7 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ``pupil_box_eye_ratio`` times as wide: a dark-brown iris' pupil is the crisper dark blob, and a detector that has
     not seen such eyes boxes it) is tried again grown by each of these about its centre (a pupil is 0.2-0.7 of the
     iris), and that fit is taken with the checks of ``box_grow`` and those below (empty: never). The real validation
-    photos: 2 of a dark-brown-eyed person's 4 found against none"""
+    photos: 3 of a dark-brown-eyed person's 4 found against 1"""
     pupil_box_eye_ratio: float = EYE_OPENING_MAX_IRIS_RATIO
     """... (see services.common.anatomy; detect's crop is wider then: DetectConfig.pupil_crop_margin)"""
     pupil_box_centre_frac: float = 0.25
