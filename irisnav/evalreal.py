@@ -41,9 +41,9 @@ from schemas import EyePose
 from services.arm.config import ArmConfig
 from services.capture.config import CaptureConfig
 from services.capture.node import CaptureNode
-from services.common.calibration import calibration_of
+from services.common.calibration import calibration_of, intrinsics_of
 from services.common.errors import BadInput
-from services.common.geometry import Ellipse
+from services.common.geometry import Ellipse, Intrinsics
 from services.detect.config import DetectConfig
 from services.detect.core import Detector
 from services.detect.node import DetectNode, open_detector
@@ -87,7 +87,7 @@ class Tracker:
         self.det_cfg = DetectConfig(model=model or "")
         self.detector: Detector = open_detector(self.det_cfg)
         self.fit_cfg = config or FitConfig()
-        self.K: tuple[float, ...] | None = None  # the last run's camera matrix (row-major)
+        self.camera: Intrinsics | None = None  # the last run's camera
 
     def graph(self) -> InprocGraph:
         return InprocGraph([
@@ -105,7 +105,7 @@ class Tracker:
                 h, w = img.shape[:2]
                 f = focal_scale * w
                 cal = calibration_of(w, h, f, f, (w - 1) / 2.0, (h - 1) / 2.0)
-                self.K = cal.K
+                self.camera = intrinsics_of(cal)
                 capture = CaptureNode(CaptureConfig(source="images:eval", stamp="media"), cal)
                 graph = self.graph()
             assert graph is not None
@@ -140,12 +140,12 @@ def score_photos(ann: AnnotationSet, entries: list[Entry], tracker: Tracker, foc
     return out
 
 
-def _projected(eye: EyePose, K: tuple[float, ...] | None) -> tuple[float, float] | None:
-    """The pose's (filtered) iris centre in the image, through the camera matrix ``K`` (row-major)."""
-    if K is None or eye.center_mm is None or eye.center_mm[2] <= 0:
+def _projected(eye: EyePose, camera: Intrinsics | None) -> tuple[float, float] | None:
+    """The pose's (filtered) iris centre in the image."""
+    if camera is None or eye.center_mm is None or eye.center_mm[2] <= 0:
         return None
-    x, y, z = eye.center_mm
-    return K[0] * x / z + K[1] * y / z + K[2], K[4] * y / z + K[5]
+    u, v = camera.project(np.array(eye.center_mm))[0]
+    return float(u), float(v)
 
 
 def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker: Tracker,
@@ -178,7 +178,7 @@ def score_sequence(ann: AnnotationSet, name: str, entries: list[Entry], tracker:
             prev = eye
         else:
             prev = None
-        c = _projected(eye, tracker.K) if eye is not None and eye.tracked else None
+        c = _projected(eye, tracker.camera) if eye is not None and eye.tracked else None
         if pose_moves is not None and c is not None and prev_c is not None:
             pose_moves.append(math.hypot(c[0] - prev_c[0], c[1] - prev_c[1]))
         prev_c = c
