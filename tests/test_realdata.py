@@ -191,8 +191,9 @@ def test_eval_real_scores_the_iris_of_a_pose_whose_gaze_alone_is_in_doubt() -> N
 
 def test_the_pose_centre_is_projected_through_the_camera_matrix() -> None:
     from irisnav.evalreal import _projected
+    from services.common.geometry import Intrinsics
 
-    K = (1000.0, 0.0, 320.0, 0.0, 1000.0, 240.0, 0.0, 0.0, 1.0)
+    K = Intrinsics(640, 480, 1000.0, 1000.0, 320.0, 240.0)
     eye = EyePose(header=Header(seq=0, stamp_ns=0), tracked=True, center_mm=(10.0, -5.0, 100.0),
                   normal=(0.0, 0.0, -1.0), confidence=0.9)
     u, v = _projected(eye, K) or (math.nan, math.nan)
