@@ -4,19 +4,28 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+TRAIN_STAMP := $(VENV)/.installed-train
 # keep Rerun's and onnxruntime's per-user files inside the project
 export XDG_CONFIG_HOME := $(CURDIR)/.cache/xdg/config
 export XDG_DATA_HOME := $(CURDIR)/.cache/xdg/data
 export XDG_CACHE_HOME := $(CURDIR)/.cache/xdg/cache
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: venv test test-fast test-distributed demo lint bench clean
+.PHONY: venv venv-train test test-fast test-train test-distributed demo lint bench clean
 
 venv: $(STAMP)
 
+# the pipeline, its tools and its tests: no torch (PyTorch is for training the detector only)
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev]"
+	@touch $@
+
+# the [train] extra (torch, onnx) for `irisnav train-detector` and tests/training/
+venv-train: $(TRAIN_STAMP)
+
+$(TRAIN_STAMP): $(STAMP)
 	$(PY) -m pip install -q -e ".[dev,train]"
 	@touch $@
 
@@ -24,6 +33,10 @@ test: venv
 	@$(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests: that is a failure here"; exit 1; fi; \
 	exit $$rc
+
+# the detector's training code that needs torch (not part of `make test`: tests/training/ is left out there)
+test-train: venv-train
+	$(PY) -m pytest -q tests/training
 
 # this issue's suite alone: three machines as network namespaces over mutual TLS, faults, fuzzed
 # decoders. Needs root (CI runs as root); the fixtures apt-get install iproute2 / openssl if missing.

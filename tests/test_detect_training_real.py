@@ -1,6 +1,6 @@
 """Training for the real domain: warm start from an exported model, and samples made from annotated real
-images (boxes that follow the limbus through scale, rotation and placement). Imports torch (the [train]
-extra), like tests/test_detect_training.py."""
+images (boxes that follow the limbus through scale, rotation and placement). The warm start from an exported
+model needs torch: tests/training/."""
 
 from __future__ import annotations
 
@@ -13,25 +13,8 @@ import numpy as np
 import pytest
 
 from irisnav.realdata import visible_iris_box
-from irisnav.training.real import RealEye, RealSampler, feather, load_real_eyes, place, real_sample
+from irisnav.training.real import RealEye, RealSampler, feather, load_real_eyes, place, real_sample, recolour_iris
 from services.common.geometry import Ellipse
-from services.detect.config import SHIPPED_MODEL
-
-
-def test_warm_start_reproduces_the_shipped_model() -> None:
-    from irisnav.training.model import Detector, ModelSpec
-    from irisnav.training.warmstart import load_onnx_weights, max_load_error
-
-    model = load_onnx_weights(Detector(ModelSpec()), SHIPPED_MODEL, 320)
-    assert max_load_error(model, SHIPPED_MODEL, 320) < 1e-2  # px / score units; a wrong mapping is off by 10s
-
-
-def test_warm_start_refuses_a_model_of_another_spec() -> None:
-    from irisnav.training.model import TINY, Detector
-    from irisnav.training.warmstart import load_onnx_weights
-
-    with pytest.raises(ValueError, match="convolution"):
-        load_onnx_weights(Detector(TINY), SHIPPED_MODEL, 320)
 
 
 def _eye(img_w: int = 200, img_h: int = 150) -> RealEye:
@@ -99,3 +82,22 @@ def test_load_real_eyes_takes_checked_entries_of_the_split_only(tmp_path: Path) 
     f.write_text(json.dumps({"version": 1, "entries": entries}))
     assert len(load_real_eyes([f], "train")) == 1 and len(load_real_eyes([f], "val")) == 1
     assert visible_iris_box(Ellipse(100, 75, 30, 28, 0), None, (200, 150))[0] == pytest.approx(70)
+
+
+def test_recolour_iris_changes_the_iris_only_and_mostly_darkens_it() -> None:
+    eye = _eye()
+    lim = eye.limbus
+    assert lim is not None
+    inside = np.zeros(eye.image.shape[:2], np.uint8)
+    cv2.ellipse(inside, ((lim.cx, lim.cy), (2 * lim.a - 6, 2 * lim.b - 6), lim.angle_deg), 1, -1)
+    outside = np.zeros_like(inside)
+    cv2.ellipse(outside, ((lim.cx, lim.cy), (2 * lim.a + 20, 2 * lim.b + 20), lim.angle_deg), 1, -1)
+    darker = 0
+    for seed in range(20):
+        img = eye.image.copy()
+        recolour_iris(np.random.default_rng(seed), img, lim)
+        assert np.array_equal(img[outside == 0], eye.image[outside == 0])  # skin and sclera untouched
+        change = img[inside == 1].astype(float).mean() - eye.image[inside == 1].astype(float).mean()
+        assert change != 0.0
+        darker += change < 0
+    assert darker >= 12  # three in four draws are a dark brown

@@ -204,7 +204,11 @@ def scene_check(detector: Detector, per_scene: int) -> dict[str, dict[str, float
 
 def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, object]:
     """Render or reuse the set, train, export; returns the training half of the report."""
-    import torch
+    try:
+        import torch
+    except ModuleNotFoundError as e:  # the pipeline's venv has no torch: training is the one thing that needs it
+        raise SystemExit("irisnav train-detector: training needs the [train] extra (torch, onnx): run `make venv-train` "
+                         "or `pip install -e .[train]` (--eval-only works without it)") from e
 
     from irisnav.training.data import Augment, JoinedSets, SampleSet, batches, render_set
     from irisnav.training.export import export_onnx, max_export_error
