@@ -155,6 +155,30 @@ def occlude(rng: np.random.Generator, img: Image, lim: Ellipse | None) -> None:
             cv2.circle(img, (int(ox), int(oy)), rad, (255, 255, 255), -1, cv2.LINE_AA)
 
 
+def recolour_iris(rng: np.random.Generator, img: Image, lim: Ellipse) -> None:
+    """The iris (inside the limbus, feathered) recoloured in place: mostly darkened towards a dark brown whose
+    texture and pupil stay, sometimes lightened or tinted. A lid over the limbus is inside the ellipse too and
+    changes colour with it; the boxes stay right."""
+    h, w = img.shape[:2]
+    r = max(lim.a, lim.b)
+    if r < 3:
+        return
+    x0, y0 = max(0, int(lim.cx - r - 2)), max(0, int(lim.cy - r - 2))
+    x1, y1 = min(w, int(lim.cx + r + 3)), min(h, int(lim.cy + r + 3))
+    if x1 <= x0 or y1 <= y0:
+        return
+    mask = np.zeros((y1 - y0, x1 - x0), np.float32)
+    cv2.ellipse(mask, ((lim.cx - x0, lim.cy - y0), (2 * lim.a, 2 * lim.b), lim.angle_deg), 1.0, -1, cv2.LINE_AA)
+    mask = cv2.GaussianBlur(mask, (0, 0), max(0.5, 0.04 * r))[:, :, None]
+    roi = img[y0:y1, x0:x1].astype(np.float32)
+    if rng.random() < 0.75:  # dark brown: BGR gains well under one, red kept highest
+        k = _u(rng, 0.25, 0.65)
+        gains = np.array([k * _u(rng, 0.5, 0.8), k * _u(rng, 0.7, 0.9), k], np.float32)
+    else:  # lighter or another hue
+        gains = rng.uniform(0.7, 1.4, 3).astype(np.float32)
+    img[y0:y1, x0:x1] = np.clip(roi * (1 - mask + mask * gains), 0, 255).astype(np.uint8)
+
+
 def camera(rng: np.random.Generator, img: Image) -> Image:
     """White balance, gamma, contrast, blur, noise, JPEG, grayscale."""
     f = img.astype(np.float32) / 255.0
@@ -190,6 +214,8 @@ def real_sample(rng: np.random.Generator, eyes: list[RealEye], size_hint: int) -
     pool = [e for e in eyes if e.source == src]
     eye = pool[int(rng.integers(len(pool)))]
     img, lim, box = place(rng, eye, size_hint)
+    if lim is not None and rng.random() < 0.3:
+        recolour_iris(rng, img, lim)
     if rng.random() < 0.5:
         occlude(rng, img, lim)
     img = camera(rng, img)
