@@ -278,7 +278,9 @@ VIEW_HELP = ("as-is; mono (grey, delivered as mono8); red (the red channel as mo
              "softer limbus a higher-resolution camera sees); close=F (photos: a 640x480 close-up in which the "
              "iris spans F of the height, 0 < F <= 0.95); mirror (left and right swapped: the other eye, instruments "
              "from the other side); turn (rotated 180 degrees: the surgeon at the other side of the head); quarter "
-             "(rotated 90 degrees clockwise: a temporal rather than a superior approach, an eye camera on its side)")
+             "(rotated 90 degrees clockwise: a temporal rather than a superior approach, an eye camera on its side); "
+             "reflex=F (a dilated pupil lit by the microscope's coaxial light, the red reflex of cataract surgery: an "
+             "orange-red disc of F of the limbus' radius about its centre, 0 < F <= 0.8)")
 
 
 PLAIN_VIEWS = ("as-is", "mono", "red", "mirror", "turn", "quarter")  # the views that take no value
@@ -322,6 +324,8 @@ class View:
             out = cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_CUBIC)
             m = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5]])
             return out, _mapped(entry, m, s)
+        if self.kind == "reflex":
+            return red_reflex(img, entry, self.value), entry
         assert self.kind == "close"
         if entry.limbus is None:
             raise BadInput(f"{entry.image}: a close-up view needs the entry's limbus")
@@ -330,6 +334,27 @@ class View:
         m = np.array([[s, 0.0, w / 2 - s * entry.limbus.cx], [0.0, s, h / 2 - s * entry.limbus.cy]])
         out = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         return out, _mapped(entry, m, s)
+
+
+def red_reflex(img: np.ndarray, entry: Entry, frac: float) -> np.ndarray:
+    """``img`` with the red reflex in a dilated pupil: an orange-red disc (brightest at its centre, soft edge) of
+    ``frac`` of the limbus' semi-axes about the limbus' centre; a mono image gets its brightness."""
+    e = entry.limbus
+    if e is None:
+        return img
+    h, w = img.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    t = math.radians(e.angle_deg)
+    u = ((xx - e.cx) * math.cos(t) + (yy - e.cy) * math.sin(t)) / (frac * e.a)
+    v = (-(xx - e.cx) * math.sin(t) + (yy - e.cy) * math.cos(t)) / (frac * e.b)
+    rho = np.sqrt(u * u + v * v)
+    edge = max(1.0, 0.04 * frac * e.a)  # px of the margin's blur
+    alpha = np.clip((1.0 - rho) * frac * e.a / edge + 0.5, 0.0, 1.0)[:, :, None]
+    glow = (1.0 - 0.35 * np.clip(rho, 0, 1) ** 2)[:, :, None]
+    colour = np.array([40.0, 105.0, 235.0], np.float32) * glow  # BGR: orange-red
+    bgr = img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    out = np.clip(bgr * (1 - alpha) + colour * alpha, 0, 255).astype(np.uint8)
+    return out if img.ndim == 3 else cv2.cvtColor(out, cv2.COLOR_BGR2GRAY)
 
 
 def _mapped(entry: Entry, m: np.ndarray, s: float) -> Entry:
@@ -360,7 +385,7 @@ def parse_view(text: str) -> View:
         if value:
             raise BadInput(f"--view {text}: {kind} takes no value")
         return View(kind)
-    if kind not in ("enlarge", "close"):
+    if kind not in ("enlarge", "close", "reflex"):
         raise BadInput(f"--view {text}: unknown view {kind!r} (one of: {VIEW_HELP})")
     try:
         v = float(value)
@@ -371,4 +396,6 @@ def parse_view(text: str) -> View:
         raise BadInput(f"--view {text}: enlarge must be in (1, 8], got {v:g}")
     if kind == "close" and not (math.isfinite(v) and 0.0 < v <= 0.95):
         raise BadInput(f"--view {text}: close must be in (0, 0.95], got {v:g}")
+    if kind == "reflex" and not (math.isfinite(v) and 0.0 < v <= 0.8):
+        raise BadInput(f"--view {text}: reflex must be in (0, 0.8], got {v:g}")
     return View(kind, v)

@@ -89,8 +89,25 @@ def test_mono_views_are_single_channel_and_keep_the_annotation() -> None:
     assert View("mono").apply(mono, entry)[0] is mono  # already mono: as it is
 
 
+def test_red_reflex_view_lights_the_pupil_inside_the_limbus_only() -> None:
+    img, entry = _eye()
+    out, same = parse_view("reflex=0.5").apply(img, entry)
+    assert same == entry and out.shape == img.shape and parse_view("reflex=0.5").name == "reflex=0.5"
+    assert entry.limbus is not None
+    pupil = ellipse_mask(Ellipse(entry.limbus.cx, entry.limbus.cy, 0.4 * entry.limbus.a, 0.4 * entry.limbus.b,
+                                 entry.limbus.angle_deg), img.shape[:2]) > 0
+    outside = ellipse_mask(Ellipse(entry.limbus.cx, entry.limbus.cy, 0.6 * entry.limbus.a, 0.6 * entry.limbus.b,
+                                   entry.limbus.angle_deg), img.shape[:2]) == 0
+    assert out[pupil][:, 2].mean() > 200 and out[pupil][:, 0].mean() < 60  # orange-red: bright red, little blue
+    assert np.array_equal(out[outside], img[outside])  # the iris ring and everything beyond as they were
+    mono = View("mono").apply(img, entry)[0]
+    lit = View("reflex", 0.5).apply(mono, entry)[0]
+    assert lit.ndim == 2 and lit[pupil].mean() > mono[pupil].mean() + 40
+
+
 @pytest.mark.parametrize("text,words", [("fisheye", "unknown view"), ("enlarge=1", "(1, 8]"),
                                         ("enlarge=x", "needs a number"), ("close=0", "(0, 0.95]"),
+                                        ("reflex=0.9", "(0, 0.8]"),
                                         ("mono=2", "takes no value")])
 def test_bad_views_are_named(text: str, words: str) -> None:
     with pytest.raises(BadInput, match=re.escape(words)):

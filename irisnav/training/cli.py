@@ -207,8 +207,8 @@ def train_and_export(args: argparse.Namespace, model_path: Path) -> dict[str, ob
     try:
         import torch
     except ModuleNotFoundError as e:  # the pipeline's venv has no torch: training is the one thing that needs it
-        raise SystemExit("irisnav train-detector: training needs the [train] extra (torch, onnx): run `make venv-train` "
-                         "or `pip install -e .[train]` (--eval-only works without it)") from e
+        raise SystemExit("irisnav train-detector: training needs the [train] extra (torch, onnx): run "
+                         "`make venv-train` or `pip install -e .[train]` (--eval-only works without it)") from e
 
     from irisnav.training.data import Augment, JoinedSets, SampleSet, batches, render_set
     from irisnav.training.export import export_onnx, max_export_error
