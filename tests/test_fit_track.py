@@ -16,6 +16,7 @@ from services.fit.core import (
     components_ellipse,
     ellipse_components,
     eye_size_agreement,
+    fading_best,
     fit_iris,
     nan_median,
     pupil_likeness,
@@ -265,9 +266,35 @@ def test_nan_median_is_numpys() -> None:
     ("track_gate_frac", 0.0), ("track_gate_sigmas", -1.0), ("track_size_gate", math.nan), ("track_size_jump", -0.1),
     ("track_jump_confidence", 1.5), ("track_confirm_frames", 0), ("track_accel_frac", 0.0),
     ("track_walk_frac", -0.1), ("track_rate_decay_s", 0.0), ("track_noise_frames", 0), ("track_search_frac", 1.0),
-    ("track_keep", 0.0), ("track_max_age_s", -1.0), ("eye_width_ratio", -1.0), ("eye_width_sigma", 0.0),
+    ("track_keep", 0.0), ("track_keep_memory_s", -1.0), ("track_max_age_s", -1.0), ("eye_width_ratio", -1.0), ("eye_width_sigma", 0.0),
     ("pupil_ring_range", (0.3, 0.1)), ("pupil_ring_share", math.inf),
 ])
 def test_track_and_pupil_settings_are_validated_by_name(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         msgspec.structs.replace(CFG, **{field: value}).validate()
+
+
+def test_fading_best_halves_over_its_memory() -> None:
+    assert fading_best(0.8, 1.0, 1.5, 0.5) == pytest.approx(0.4)
+    assert fading_best(0.8, 1.0, 2.0, 0.5) == pytest.approx(0.2)
+    assert fading_best(0.8, 1.0, 0.5, 0.5) == pytest.approx(0.8)  # never above the value (a clock that went back)
+    assert fading_best(0.8, 1.0, 9.0, 0.0) == 0.8  # no memory: as it is
+
+
+def test_the_track_is_held_to_its_recent_best_not_its_last_fit() -> None:
+    """A lid over the limbus lowers one fit's confidence; the next frame's track must still reach track_keep of the
+    clear view's (faded over track_keep_memory_s), so a squashed fit cannot lower the bar for the ones after it."""
+    node = FitNode(CFG)
+    for i in range(3):
+        clear = _feed(node, eye_image(160.0), _box_at(160.0), i / 30.0, i)
+    hidden = _feed(node, eye_image(160.0, lids=True), _box_at(160.0), 3 / 30.0, 3)
+    assert clear.found and hidden.found and hidden.confidence < clear.confidence - 0.05
+    t = 3 / 30.0
+    assert node._reference(t) == pytest.approx(clear.confidence * 0.5 ** ((1 / 30.0) / CFG.track_keep_memory_s),
+                                               rel=1e-6)
+    assert node._reference(t + CFG.track_keep_memory_s) == pytest.approx(node._reference(t) / 2)
+    last_only = FitNode(msgspec.structs.replace(CFG, track_keep_memory_s=0.0))
+    for i in range(3):
+        _feed(last_only, eye_image(160.0), _box_at(160.0), i / 30.0, i)
+    again = _feed(last_only, eye_image(160.0, lids=True), _box_at(160.0), t, 3)
+    assert last_only._reference(t + 1.0) == pytest.approx(again.confidence)

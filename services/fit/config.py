@@ -111,6 +111,12 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     make the fit jump between them)"""
     track_keep: float = 0.85
     """... otherwise it competes with the other starts, which must beat it by 1 / track_keep"""
+    track_keep_memory_s: float = 0.5
+    """the confidence the track is held to (track_keep x it) is the best of its recent fits', fading to half over
+    this time, not the last fit's alone: a lid's or a saccade's squashed fit that a frame took at a lower confidence
+    would otherwise lower the bar for the next, and a closed-loop run kept such a fit (support 0.74, b 5 px short,
+    a 17 deg gaze error) for five frames of a still eye while the other starts held the limbus at 0.96. 0: the
+    last fit's"""
     track_gate_frac: float = 0.15
     """a fit is the tracked iris when its centre is within this fraction of the track's major semi-axis of the
     track's prediction (a partly hidden real limbus scatters by up to 0.1 from frame to frame; a 20 deg turn of
@@ -281,6 +287,8 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             ("track_search_frac", math.isfinite(self.track_search_frac) and 0.0 < self.track_search_frac < 1.0,
              "must be in (0, 1)"),
             ("track_keep", math.isfinite(self.track_keep) and 0.0 < self.track_keep <= 1.0, "must be in (0, 1]"),
+            ("track_keep_memory_s", math.isfinite(self.track_keep_memory_s) and self.track_keep_memory_s >= 0.0,
+             "must be >= 0 (0: the last fit's confidence)"),
             ("box_grow", math.isfinite(self.box_grow) and 1.0 <= self.box_grow <= 3.0,
              "must be in [1, 3] (1: the fit is not tried in a grown box)"),
             ("box_extend", math.isfinite(self.box_extend) and 0.0 <= self.box_extend <= 1.0,

@@ -1146,6 +1146,14 @@ def components_ellipse(z: FloatArray) -> Ellipse:
     return normalize_ellipse(float(z[0]), float(z[1]), m + h, m - h, math.degrees(math.atan2(z[4], z[3])) / 2.0)
 
 
+def fading_best(value: float, set_s: float, t_s: float, memory_s: float) -> float:
+    """``value`` (set at ``set_s``) faded to half per ``memory_s`` by ``t_s``; ``memory_s`` 0: as it is (the caller
+    then replaces it with each new value rather than keeping the best)."""
+    if memory_s <= 0.0:
+        return value
+    return value * 0.5 ** (max(t_s - set_s, 0.0) / memory_s)
+
+
 def track_start(e: Ellipse, t_s: float) -> Track:
     """A new track at the fit ``e``: its position as measured, its rate unknown (about a semi-axis per s)."""
     z = ellipse_components(e)

@@ -27,6 +27,7 @@ from services.fit.core import (
     FitResult,
     Image,
     Track,
+    fading_best,
     fit_iris,
     size_jumped,
     track_agrees,
@@ -51,7 +52,7 @@ class FitNode:
         self.counters: collections.Counter[str] = collections.Counter()
         self._track: Track | None = None  # the stream's iris track
         self._pending: tuple[Ellipse, float, int] | None = None  # a jump or start awaiting confirmation: fit, t, count
-        self._track_confidence = 0.0  # the confidence of the track's last fit
+        self._track_confidence = (0.0, 0.0)  # the track's reference confidence and when it was set (s)
 
     def handle(self, topic: str, msg: Message, now_ns: int) -> list[tuple[str, Message]]:
         if topic != "regions":
@@ -88,11 +89,16 @@ class FitNode:
             pixels = _pixels(msg.crop)
             previous = self._previous(msg.header.stamp_ns)
             return fit_iris(pixels, (msg.crop.x0, msg.crop.y0), _xyxy(iris), sclera_box, self.config, previous,
-                            self._track_confidence if previous is not None else 0.0, box_score=iris.score)
+                            self._reference(msg.header.stamp_ns * 1e-9) if previous is not None else 0.0,
+                            box_score=iris.score)
         except FitInputError as exc:
             return self._reject(msg, exc.reason, str(exc))
         except (ValueError, cv2.error, np.linalg.LinAlgError) as exc:  # a bug, but never a crash
             return self._reject(msg, "fit_error", f"{type(exc).__name__}: {exc}", exc_info=True)
+
+    def _reference(self, t_s: float) -> float:
+        """The confidence the track is held to at ``t_s``: its recent best, faded (``track_keep_memory_s``)."""
+        return fading_best(*self._track_confidence, t_s, self.config.track_keep_memory_s)
 
     def _previous(self, stamp_ns: int) -> Ellipse | None:
         """The track's prediction if the track is recent (a video: it starts this frame's search)."""
@@ -120,7 +126,9 @@ class FitNode:
         if track is not None and predicted is not None and track_agrees(e, predicted, cfg,
                                                                          track_spread(track, t_s, cfg)):
             self._track = track_update(track, e, t_s, cfg, result.confidence)
-            self._pending, self._track_confidence = None, result.confidence
+            self._pending = None
+            kept = self._reference(t_s) if cfg.track_keep_memory_s > 0 else 0.0
+            self._track_confidence = (max(result.confidence, kept), t_s)
             return replace(result, ellipse=self._track.ellipse) if cfg.track_smoothing else result
         count = 1
         if self._pending is not None and track_agrees(e, self._pending[0], cfg):
@@ -131,7 +139,7 @@ class FitNode:
         resized = predicted is not None and size_jumped(e, predicted, cfg)
         confident = result.confidence >= cfg.track_jump_confidence and not resized
         if track is None or confident or count >= cfg.track_confirm_frames:
-            self._track, self._pending, self._track_confidence = track_start(e, t_s), None, result.confidence
+            self._track, self._pending, self._track_confidence = track_start(e, t_s), None, (result.confidence, t_s)
             self.counters["track.started" if track is None else "track.jumped"] += 1
             return result
         self._pending = (e, t_s, count)
