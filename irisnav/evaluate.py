@@ -187,7 +187,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--real", type=Path, action="append", default=None, metavar="FILE.json",
                    help="score on annotated real images instead of the rendered scenes (repeatable)")
     p.add_argument("--split", choices=["val", "train", "all"], default="val", help="with --real: which split")
-    p.add_argument("--sheet", type=Path, default=None, help="with --real: overlay sheet PNG (default FILE.sheet.png)")
+    p.add_argument("--sheet", type=Path, default=None,
+                   help="with --real: overlay sheet PNG (default FILE.sheet.png; with several files, SHEET's name "
+                   "gets each file's: S.png -> S.photos.png)")
     p.add_argument("--fit-set", action="append", default=[], metavar="KEY=VALUE",
                    help="a fit setting (as the fit stage's --set), e.g. min_confidence=0")
     p.add_argument("--photo-focal-scale", type=float, default=1.5, help="with --real: photos' f in image widths")
@@ -265,7 +267,8 @@ def main_real(args: argparse.Namespace) -> int:
             f: dict[str, Any] = {}
             sheets = []
             for view in views:
-                sheet = args.sheet if args.sheet and len(args.real) == 1 else path.with_suffix(".sheet.png")
+                sheet = path.with_suffix(".sheet.png") if args.sheet is None else args.sheet if len(args.real) == 1 \
+                    else args.sheet.with_name(f"{args.sheet.stem}.{path.stem}{args.sheet.suffix}")  # one per file
                 if view.kind != "as-is":  # each view its own sheet, beside the plain one
                     sheet = sheet.with_name(f"{sheet.stem}.{view.name.replace('=', '')}{sheet.suffix}")
                 f.update(evaluate_real(path, args.model, splits, args.photo_focal_scale, sheet, fit_config=fit_cfg,

@@ -266,7 +266,8 @@ def test_nan_median_is_numpys() -> None:
     ("track_gate_frac", 0.0), ("track_gate_sigmas", -1.0), ("track_size_gate", math.nan), ("track_size_jump", -0.1),
     ("track_jump_confidence", 1.5), ("track_confirm_frames", 0), ("track_accel_frac", 0.0),
     ("track_walk_frac", -0.1), ("track_rate_decay_s", 0.0), ("track_noise_frames", 0), ("track_search_frac", 1.0),
-    ("track_keep", 0.0), ("track_keep_memory_s", -1.0), ("track_max_age_s", -1.0), ("eye_width_ratio", -1.0), ("eye_width_sigma", 0.0),
+    ("track_keep", 0.0), ("track_keep_memory_s", -1.0), ("track_max_age_s", -1.0), ("eye_width_ratio", -1.0),
+    ("eye_width_sigma", 0.0),
     ("pupil_ring_range", (0.3, 0.1)), ("pupil_ring_share", math.inf),
 ])
 def test_track_and_pupil_settings_are_validated_by_name(field: str, value: object) -> None:

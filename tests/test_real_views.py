@@ -149,6 +149,14 @@ def test_eval_real_reports_each_view_in_its_own_rows(tmp_path: Path, capsys: pyt
     assert abs(cx - 130) < 15 and abs(cy - 97) < 15, (cx, cy)
     assert main([*args, "--view", "sideways"]) == 2
     assert "sideways" in capsys.readouterr().err
+    # --sheet names the sheet; with several files each gets its own, named after the file
+    (tmp_path / "more.json").write_text((tmp_path / "photos.json").read_text())
+    assert main([*args, "--sheet", str(tmp_path / "one.png")]) == 0
+    assert (tmp_path / "one.png").exists()
+    assert main([*args, "--real", str(tmp_path / "more.json"), "--sheet", str(tmp_path / "s.png"),
+                 "--view", "as-is", "--view", "mono"]) == 0
+    for sheet in ("s.photos.png", "s.more.png", "s.photos.mono.png", "s.more.mono.png"):
+        assert (tmp_path / sheet).exists(), sheet
 
 
 def test_eval_real_reports_the_spread_over_ransac_seeds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
