@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 from dataclasses import replace
 
 import cv2
@@ -125,7 +126,8 @@ class FitNode:
         predicted = None if track is None else track_predict(track, t_s, cfg)
         if track is not None and predicted is not None and track_agrees(e, predicted, cfg,
                                                                          track_spread(track, t_s, cfg)):
-            self._track = track_update(track, e, t_s, cfg, result.confidence)
+            precision = result.residual_px * math.sqrt(2.0 / result.inliers) if result.inliers > 0 else None
+            self._track = track_update(track, e, t_s, cfg, result.confidence, precision)
             self._pending = None
             kept = self._reference(t_s) if cfg.track_keep_memory_s > 0 else 0.0
             self._track_confidence = (max(result.confidence, kept), t_s)
