@@ -266,7 +266,7 @@ def test_nan_median_is_numpys() -> None:
     ("track_gate_frac", 0.0), ("track_gate_sigmas", -1.0), ("track_size_gate", math.nan), ("track_size_jump", -0.1),
     ("track_jump_confidence", 1.5), ("track_confirm_frames", 0), ("track_accel_frac", 0.0),
     ("track_walk_frac", -0.1), ("track_rate_decay_s", 0.0), ("track_noise_frames", 0), ("track_search_frac", 1.0),
-    ("track_keep", 0.0), ("track_keep_memory_s", -1.0), ("track_clear_confidence", 1.5), ("track_max_age_s", -1.0),
+    ("track_keep", 0.0), ("track_keep_memory_s", -1.0), ("track_clear_support", -0.1), ("track_max_age_s", -1.0),
     ("eye_width_ratio", -1.0),
     ("eye_width_sigma", 0.0),
     ("pupil_ring_range", (0.3, 0.1)), ("pupil_ring_share", math.inf),
@@ -313,9 +313,9 @@ def test_a_clear_view_is_followed_at_once_after_the_eye_stopped_and_starts_again
         worst = 0.0
         for i, x in enumerate(xs):
             out = _feed(node, eye_image(x), _box_at(x), i / 15.0, i)
-            assert out.found and out.iris is not None and out.confidence >= CFG.track_clear_confidence
+            assert out.found and out.iris is not None and out.support >= CFG.track_clear_support
             worst = max(worst, abs(out.iris.cx - truth(x).cx))
         return worst
 
     assert worst_error(CFG) < 0.1
-    assert worst_error(msgspec.structs.replace(CFG, track_clear_confidence=1.0)) > 1.0  # the scatter alone: a lag
+    assert worst_error(msgspec.structs.replace(CFG, track_clear_support=1.1)) > 1.0  # the scatter alone: a lag

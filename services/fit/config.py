@@ -148,12 +148,13 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """a fit of at least track_jump_confidence further than this many times its expected spread from the track's
     prediction is reported as it is (and the track moves there): a clear view of an eye that sped up is not
     smoothed into a lag"""
-    track_clear_confidence: float = 0.8
-    """a fit at least this confident (a clear view: renders, an unhidden limbus) has its own centre precision
-    (residual_px x sqrt(2 / inliers)) as its centre's noise, in the filter and in that test, where it is less than
-    the recent fits' scatter: that scatter is their third differences, which an eye stopping after a saccade fills
-    for track_noise_frames frames, and in a closed-loop run the next saccade's first frame, fitted right at 0.96,
-    was smoothed 6 px back (a 4.7 deg gaze error); 1: the scatter alone (real surgical views fit at 0.2-0.5)"""
+    track_clear_support: float = 0.9
+    """a fit that saw at least this share of the limbus (its inliers over the rays: a clear view, as renders give;
+    real surgical views see 0.5-0.75 of it, lids leave a real photo 0.6-0.8) and of at least track_jump_confidence
+    has its own centre precision (residual_px x sqrt(2 / inliers)) as its centre's noise, in the filter and in that
+    test, where it is less than the recent fits' scatter: that scatter is their third differences, which an eye
+    stopping after a saccade fills for track_noise_frames frames, and in a closed-loop run the next saccade's first
+    frame, fitted right at 0.96, was smoothed 6 px back (a 4.7 deg gaze error); above 1: the scatter alone"""
     track_rate_decay_s: float = 0.3
     """the filter's rate of the centre decays with this time constant (an eye moves and stops, and a rate read
     from scattered fits must not carry the track away); the shape has no rate"""
@@ -333,7 +334,8 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
              "must be a positive finite number"),
             ("track_walk_frac", math.isfinite(self.track_walk_frac) and self.track_walk_frac >= 0.0,
              "must be a finite number >= 0"),
-            ("track_clear_confidence", 0.0 <= self.track_clear_confidence <= 1.0, "must be in [0, 1]"),
+            ("track_clear_support", math.isfinite(self.track_clear_support) and self.track_clear_support >= 0.0,
+             "must be >= 0 (above 1: never)"),
             ("track_snap_sigmas", math.isfinite(self.track_snap_sigmas) and self.track_snap_sigmas > 0.0,
              "must be a positive finite number"),
             ("track_rate_decay_s", math.isfinite(self.track_rate_decay_s) and self.track_rate_decay_s > 0.0,

@@ -1200,7 +1200,7 @@ def track_spread(track: Track, t_s: float, cfg: FitConfig) -> float:
 
 
 def track_update(track: Track, e: Ellipse, t_s: float, cfg: FitConfig, confidence: float = 0.0,
-                 precision_px: float | None = None) -> Track:
+                 precision_px: float | None = None, support: float = 0.0) -> Track:
     """The track after the fit ``e`` at ``t_s`` (which agrees with it) of confidence ``confidence``.
 
     Each component's measurement noise is the fits' own scatter (:attr:`Track.noise_px`): a fit's difference from
@@ -1211,9 +1211,10 @@ def track_update(track: Track, e: Ellipse, t_s: float, cfg: FitConfig, confidenc
     and a random walk of ``track_walk_frac`` mean semi-axes per sqrt(s). A confident fit (at least
     ``track_jump_confidence``) further from the prediction than ``track_snap_sigmas`` x its expected spread (the
     eye sped up, or stopped, faster than the filter assumes) is taken as it is: a clear view is not smoothed into
-    a lag. A clear view's fit (at least ``track_clear_confidence``) of centre precision ``precision_px`` (its own:
-    residual over the root of its inliers) has that as its centre's noise, if less than the recent fits' scatter,
-    which the eye's own stops and starts inflate."""
+    a lag. A clear view's fit (``support`` of the limbus at least ``track_clear_support``, confidence at least
+    ``track_jump_confidence``) of centre precision ``precision_px`` (its own: residual over the root of its inliers)
+    has that as its centre's noise, if less than the recent fits' scatter, which the eye's own stops and starts
+    inflate."""
     z = ellipse_components(e)
     dt = max(t_s - track.t_s, 0.0)  # 0: the same instant again (a repeated frame)
     scatter = track.scatter
@@ -1232,7 +1233,7 @@ def track_update(track: Track, e: Ellipse, t_s: float, cfg: FitConfig, confidenc
     # and a random walk of the value: fits steadier than it (a render's, a clear view's) pass through unsmoothed
     P[:, 0, 0] += (cfg.track_walk_frac * size) ** 2 * dt
     R = Track(t_s, x, P, scatter, track.recent).noise_px ** 2 + 1e-12
-    if precision_px is not None and confidence >= cfg.track_clear_confidence:
+    if precision_px is not None and support >= cfg.track_clear_support and confidence >= cfg.track_jump_confidence:
         R[:2] = np.minimum(R[:2], precision_px ** 2 + 1e-12)  # the centre of a clear view's fit: as it measured
     # the first fits were taken before their scatter was known: the track's value is no surer than their mean
     P[:, 0, 0] = np.maximum(P[:, 0, 0], R / track.fits)

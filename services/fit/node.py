@@ -127,7 +127,7 @@ class FitNode:
         if track is not None and predicted is not None and track_agrees(e, predicted, cfg,
                                                                          track_spread(track, t_s, cfg)):
             precision = result.residual_px * math.sqrt(2.0 / result.inliers) if result.inliers > 0 else None
-            self._track = track_update(track, e, t_s, cfg, result.confidence, precision)
+            self._track = track_update(track, e, t_s, cfg, result.confidence, precision, result.inliers / cfg.rays)
             self._pending = None
             kept = self._reference(t_s) if cfg.track_keep_memory_s > 0 else 0.0
             self._track_confidence = (max(result.confidence, kept), t_s)
