@@ -150,7 +150,8 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     smoothed into a lag"""
     track_clear_support: float = 0.9
     """a fit that saw at least this share of the limbus (its inliers over the rays: a clear view, as renders give;
-    real surgical views see 0.5-0.75 of it, lids leave a real photo 0.6-0.8) and of at least track_jump_confidence
+    the real surgical frames' fits see 0.34-0.76 of it, median 0.53; the real photos' 0.71-0.98, median 0.82, but
+    a still photo's track has nothing to smooth) and of at least track_jump_confidence
     has its own centre precision (residual_px x sqrt(2 / inliers)) as its centre's noise, in the filter and in that
     test, where it is less than the recent fits' scatter: that scatter is their third differences, which an eye
     stopping after a saccade fills for track_noise_frames frames, and in a closed-loop run the next saccade's first
