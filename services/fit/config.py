@@ -107,8 +107,8 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     track_search_frac: float = 0.2
     """the track's prediction is refined (geometric fit, no RANSAC, no eye prior: the track took it in) on edges
     within this fraction of the expected radius of it; if that fit stays within the gate below and its confidence
-    is at least track_keep x the track's last, it is taken without trying the other starts (other edges would only
-    make the fit jump between them)"""
+    is at least track_keep x the track's reference (see track_keep_memory_s), it is taken without trying the other
+    starts (other edges would only make the fit jump between them)"""
     track_keep: float = 0.85
     """... otherwise it competes with the other starts, which must beat it by 1 / track_keep"""
     track_keep_memory_s: float = 0.5

@@ -106,9 +106,9 @@ def fit_iris(crop: Image, offset: tuple[int, int], iris_box: BoxPx, sclera_box: 
     :class:`FitInputError` if the crop or the iris box is unusable. ``previous`` (full-frame), a video's
     track's prediction, is refined first, on the edges near it (``track_search_frac``; geometric fit, no RANSAC):
     if that fit stays where the track is expected and its confidence is at least ``track_keep`` x
-    ``previous_confidence`` (the track's last), it is taken without trying the other starts; otherwise it competes
-    with them, which must beat it by ``1 / track_keep``. ``box_score`` is the detector's score of the iris box: a box it
-    is unsure of lowers the confidence (:func:`detection_agreement`).
+    ``previous_confidence`` (the track's reference: its recent best, faded), it is taken without trying the other
+    starts; otherwise it competes with them, which must beat it by ``1 / track_keep``. ``box_score`` is the
+    detector's score of the iris box: a box it is unsure of lowers the confidence (:func:`detection_agreement`).
     """
     mono = to_mono(crop)
     ox, oy = offset

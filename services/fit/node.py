@@ -127,7 +127,7 @@ class FitNode:
         if track is not None and predicted is not None and track_agrees(e, predicted, cfg,
                                                                          track_spread(track, t_s, cfg)):
             precision = result.residual_px * math.sqrt(2.0 / result.inliers) if result.inliers > 0 else None
-            self._track = track_update(track, e, t_s, cfg, result.confidence, precision, result.inliers / cfg.rays)
+            self._track = track_update(track, e, t_s, cfg, result.confidence, precision, _support(result, cfg.rays))
             self._pending = None
             kept = self._reference(t_s) if cfg.track_keep_memory_s > 0 else 0.0
             self._track_confidence = (max(result.confidence, kept), t_s)
@@ -184,5 +184,10 @@ def _to_message(msg: Regions, r: FitResult, rays: int) -> IrisFit:
         residual_px=r.residual_px,
         confidence=r.confidence,
         reason=r.reason,
-        support=min(max(r.inliers / rays, 0.0), 1.0) if e is not None and rays > 0 else 0.0,
+        support=_support(r, rays) if e is not None else 0.0,
     )
+
+
+def _support(r: FitResult, rays: int) -> float:
+    """The share of the fit's edge rays that found an inlier edge (0..1): how much of the limbus it saw."""
+    return min(max(r.inliers / rays, 0.0), 1.0) if rays > 0 else 0.0
