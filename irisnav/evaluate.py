@@ -249,6 +249,14 @@ def _fit_config(overrides: list[str]) -> FitConfig:
     return load_settings(FitConfig, None, parse_overrides(overrides), section="fit")
 
 
+def sheet_path(sheet: Path | None, annotations: Path, several: bool) -> Path:
+    """Where the overlay sheet of ``annotations`` goes: FILE.sheet.png beside it by default; ``sheet`` as given for
+    one file, and with the file's name in it for several (S.png -> S.photos.png)."""
+    if sheet is None:
+        return annotations.with_suffix(".sheet.png")
+    return sheet.with_name(f"{sheet.stem}.{annotations.stem}{sheet.suffix}") if several else sheet
+
+
 def main_real(args: argparse.Namespace) -> int:
     import msgspec
 
@@ -267,8 +275,7 @@ def main_real(args: argparse.Namespace) -> int:
             f: dict[str, Any] = {}
             sheets = []
             for view in views:
-                sheet = path.with_suffix(".sheet.png") if args.sheet is None else args.sheet if len(args.real) == 1 \
-                    else args.sheet.with_name(f"{args.sheet.stem}.{path.stem}{args.sheet.suffix}")  # one per file
+                sheet = sheet_path(args.sheet, path, several=len(args.real) > 1)
                 if view.kind != "as-is":  # each view its own sheet, beside the plain one
                     sheet = sheet.with_name(f"{sheet.stem}.{view.name.replace('=', '')}{sheet.suffix}")
                 f.update(evaluate_real(path, args.model, splits, args.photo_focal_scale, sheet, fit_config=fit_cfg,

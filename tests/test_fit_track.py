@@ -23,6 +23,7 @@ from services.fit.core import (
     to_mono,
     track_agrees,
     track_predict,
+    track_reference,
     track_start,
     track_update,
 )
@@ -281,6 +282,13 @@ def test_fading_best_halves_over_its_memory() -> None:
     assert fading_best(0.8, 1.0, 2.0, 0.5) == pytest.approx(0.2)
     assert fading_best(0.8, 1.0, 0.5, 0.5) == pytest.approx(0.8)  # never above the value (a clock that went back)
     assert fading_best(0.8, 1.0, 9.0, 0.0) == 0.8  # no memory: as it is
+
+
+def test_track_reference_keeps_the_better_of_the_new_fit_and_the_faded_best() -> None:
+    assert track_reference((0.8, 1.0), 0.3, 1.5, CFG) == (pytest.approx(0.4), 1.5)  # 0.8 halved over 0.5 s
+    assert track_reference((0.8, 1.0), 0.6, 1.5, CFG) == (0.6, 1.5)
+    last = msgspec.structs.replace(CFG, track_keep_memory_s=0.0)
+    assert track_reference((0.8, 1.0), 0.3, 1.01, last) == (0.3, 1.01)  # no memory: the new fit's
 
 
 def test_the_track_is_held_to_its_recent_best_not_its_last_fit() -> None:

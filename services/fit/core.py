@@ -1147,11 +1147,30 @@ def components_ellipse(z: FloatArray) -> Ellipse:
 
 
 def fading_best(value: float, set_s: float, t_s: float, memory_s: float) -> float:
-    """``value`` (set at ``set_s``) faded to half per ``memory_s`` by ``t_s``; ``memory_s`` 0: as it is (the caller
-    then replaces it with each new value rather than keeping the best)."""
+    """``value`` (set at ``set_s``) faded to half per ``memory_s`` by ``t_s``; ``memory_s`` 0: as it is (then
+    :func:`track_reference` replaces it with each new value rather than keeping the best)."""
     if memory_s <= 0.0:
         return value
     return value * 0.5 ** (max(t_s - set_s, 0.0) / memory_s)
+
+
+def track_reference(reference: tuple[float, float], confidence: float, t_s: float,
+                    cfg: FitConfig) -> tuple[float, float]:
+    """The track's reference confidence (value, set at s) after a fit of ``confidence`` at ``t_s`` joined it: the
+    better of that fit's and the faded reference (``track_keep_memory_s``; 0: that fit's)."""
+    if cfg.track_keep_memory_s <= 0.0:
+        return confidence, t_s
+    return max(confidence, fading_best(*reference, t_s, cfg.track_keep_memory_s)), t_s
+
+
+def fit_support(fit: FitResult, rays: int) -> float:
+    """The share of the fit's edge rays that found an inlier edge (0..1): how much of the limbus it saw."""
+    return min(max(fit.inliers / rays, 0.0), 1.0) if rays > 0 else 0.0
+
+
+def centre_precision_px(fit: FitResult) -> float | None:
+    """The fit's own centre precision: its edge residual over the root of half its inliers (None without any)."""
+    return fit.residual_px * math.sqrt(2.0 / fit.inliers) if fit.inliers > 0 else None
 
 
 def track_start(e: Ellipse, t_s: float) -> Track:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import math
 from dataclasses import replace
 
 import cv2
@@ -28,11 +27,14 @@ from services.fit.core import (
     FitResult,
     Image,
     Track,
+    centre_precision_px,
     fading_best,
     fit_iris,
+    fit_support,
     size_jumped,
     track_agrees,
     track_predict,
+    track_reference,
     track_spread,
     track_start,
     track_update,
@@ -126,11 +128,10 @@ class FitNode:
         predicted = None if track is None else track_predict(track, t_s, cfg)
         if track is not None and predicted is not None and track_agrees(e, predicted, cfg,
                                                                          track_spread(track, t_s, cfg)):
-            precision = result.residual_px * math.sqrt(2.0 / result.inliers) if result.inliers > 0 else None
-            self._track = track_update(track, e, t_s, cfg, result.confidence, precision, _support(result, cfg.rays))
+            self._track = track_update(track, e, t_s, cfg, result.confidence, centre_precision_px(result),
+                                       fit_support(result, cfg.rays))
             self._pending = None
-            kept = self._reference(t_s) if cfg.track_keep_memory_s > 0 else 0.0
-            self._track_confidence = (max(result.confidence, kept), t_s)
+            self._track_confidence = track_reference(self._track_confidence, result.confidence, t_s, cfg)
             return replace(result, ellipse=self._track.ellipse) if cfg.track_smoothing else result
         count = 1
         if self._pending is not None and track_agrees(e, self._pending[0], cfg):
@@ -184,10 +185,6 @@ def _to_message(msg: Regions, r: FitResult, rays: int) -> IrisFit:
         residual_px=r.residual_px,
         confidence=r.confidence,
         reason=r.reason,
-        support=_support(r, rays) if e is not None else 0.0,
+        support=fit_support(r, rays) if e is not None else 0.0,
     )
 
-
-def _support(r: FitResult, rays: int) -> float:
-    """The share of the fit's edge rays that found an inlier edge (0..1): how much of the limbus it saw."""
-    return min(max(r.inliers / rays, 0.0), 1.0) if rays > 0 else 0.0
