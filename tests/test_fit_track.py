@@ -3,23 +3,33 @@ that keep a pupil boxed as the iris from being tracked."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
+from typing import Any
 
+import cv2
 import msgspec
 import numpy as np
 import pytest
 
 from schemas import Box, Crop, Header, IrisFit, Regions
 from services.common.geometry import Ellipse
+from services.fit import core as fit_core
 from services.fit.config import FitConfig
 from services.fit.core import (
+    FitResult,
+    _Candidate,
     components_ellipse,
+    edge_shift,
     ellipse_components,
+    ellipse_points,
     eye_size_agreement,
     fading_best,
     fit_iris,
     nan_median,
     pupil_likeness,
+    shifted_start,
     to_mono,
     track_agrees,
     track_predict,
@@ -268,6 +278,7 @@ def test_nan_median_is_numpys() -> None:
     ("track_jump_confidence", 1.5), ("track_confirm_frames", 0), ("track_accel_frac", 0.0),
     ("track_walk_frac", -0.1), ("track_rate_decay_s", 0.0), ("track_noise_frames", 0), ("track_search_frac", 1.0),
     ("track_keep", 0.0), ("track_keep_memory_s", -1.0), ("track_clear_support", -0.1), ("track_max_age_s", -1.0),
+    ("track_shift_majority", -0.1), ("track_shift_majority", math.nan),
     ("eye_width_ratio", -1.0),
     ("eye_width_sigma", 0.0),
     ("pupil_ring_range", (0.3, 0.1)), ("pupil_ring_share", math.inf),
@@ -327,3 +338,102 @@ def test_a_clear_view_is_followed_at_once_after_the_eye_stopped_and_starts_again
 
     assert worst_error(CFG) < 0.1
     assert worst_error(msgspec.structs.replace(CFG, track_clear_support=1.1)) > 1.0  # the scatter alone: a lag
+
+
+# ------------------------------------------------------------------------- a start the eye has left
+
+
+def _arc(e: Ellipse, deg0: float, deg1: float, n: int = 60) -> np.ndarray:
+    return ellipse_points(e, np.radians(np.linspace(deg0, deg1, n)))
+
+
+def test_edge_shift_recovers_the_move_and_ignores_edges_beyond_its_reach() -> None:
+    start = Ellipse(100.0, 80.0, 40.0, 34.0, 20.0)
+    moved = Ellipse(106.0, 77.0, 40.0, 34.0, 20.0)
+    pts = _arc(moved, -60.0, 240.0)  # the limbus less its lower arc (a lid)
+    t = edge_shift(start, pts, reach_px=10.0)
+    assert np.allclose(t, (6.0, -3.0), atol=0.15), t
+    # a lid's straight edge 25 px off, beyond the reach, changes nothing
+    lid = np.column_stack((np.linspace(60.0, 140.0, 30), np.full(30, 130.0)))
+    t_lid = edge_shift(start, np.vstack((pts, lid)), reach_px=10.0)
+    assert np.allclose(t_lid, t, atol=0.05), t_lid
+    assert np.allclose(edge_shift(moved, pts, reach_px=10.0), 0.0, atol=1e-6)
+
+
+def test_a_start_on_its_edges_is_left_as_it_was_whatever_else_is_in_the_window() -> None:
+    e = Ellipse(100.0, 80.0, 40.0, 34.0, 0.0)
+    pts = _arc(e, 0.0, 360.0, 96)
+    # a third of the rays found a pupil's border 6 px inside instead (an eye corner hiding the limbus there)
+    inner = _arc(Ellipse(100.0, 80.0, 34.0, 28.0, 0.0), 120.0, 240.0, 32)
+    mixed = np.vstack((pts[(np.arange(96) < 32) | (np.arange(96) >= 64)], inner))
+    assert shifted_start(e, pts, half=8.0, threshold=1.0, majority=0.6) == e
+    assert shifted_start(e, mixed, half=8.0, threshold=1.0, majority=0.6) == e
+    moved = Ellipse(107.0, 80.0, 40.0, 34.0, 0.0)
+    out = shifted_start(e, _arc(moved, 0.0, 360.0, 96), half=8.0, threshold=1.0, majority=0.6)
+    assert abs(out.cx - 107.0) < 0.1 and abs(out.cy - 80.0) < 0.1 and (out.a, out.b) == (e.a, e.b)
+
+
+SACCADE = Path(__file__).parent / "data" / "closedloop" / "saccade_frame.json"
+
+
+def _saccade_frame() -> tuple[np.ndarray, dict[str, Any]]:
+    meta = json.loads(SACCADE.read_text())
+    img = cv2.imread(str(SACCADE.with_suffix(".png")))
+    assert img is not None, SACCADE.with_suffix(".png")
+    return img, meta
+
+
+def _fit_saccade(cfg: FitConfig, tracked: list[_Candidate]) -> tuple[FitResult, Ellipse]:
+    """The recorded saccade frame fitted from the still eye's track, recording the track's own candidates."""
+    img, meta = _saccade_frame()
+    original = fit_core._refine
+
+    def refine(*args: Any, **kwargs: Any) -> tuple[_Candidate | None, str]:
+        cand, reason = original(*args, **kwargs)
+        if kwargs.get("tracked") or (len(args) > 8 and args[8]):
+            assert cand is not None
+            tracked.append(cand)
+        return cand, reason
+
+    e = meta["prediction"]
+    ox, oy = meta["crop_origin"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fit_core, "_refine", refine)
+        result = fit_iris(img, (ox, oy), tuple(meta["iris_box"]), tuple(meta["sclera_box"]), cfg,
+                          previous=Ellipse(e["cx"], e["cy"], e["a"], e["b"], e["angle_deg"]),
+                          previous_confidence=meta["track_reference_confidence"], box_score=meta["iris_score"])
+    t = meta["truth"]
+    # the candidates are in the crop's pixels
+    return result, Ellipse(t["cx"] - ox, t["cy"] - oy, t["a"], t["b"], t["angle_deg"])
+
+
+def test_a_saccade_from_a_still_eye_is_fitted_where_it_is_from_the_track_itself() -> None:
+    """A closed-loop run's frame: the eye moved 5.6 px since the still track's last fit (two frames, 60 ms). The
+    track's geometric fit could not reach its edges (its weights vanish 2 px off) and stopped 1.9 px short (the
+    pose then 2-3 deg off); moved onto them first, the track's own fit is where the eye is, sure enough to be kept
+    without trying the other starts."""
+    tracked: list[_Candidate] = []
+    result, truth_crop = _fit_saccade(CFG, tracked)
+    assert len(tracked) == 1
+    c = tracked[0].ellipse
+    assert math.hypot(c.cx - truth_crop.cx, c.cy - truth_crop.cy) < 0.1
+    assert result.found and result.confidence >= CFG.track_keep * 0.96
+
+    short: list[_Candidate] = []
+    _fit_saccade(msgspec.structs.replace(CFG, track_shift_majority=0.0), short)
+    c = short[0].ellipse
+    assert math.hypot(c.cx - truth_crop.cx, c.cy - truth_crop.cy) > 1.0
+
+
+def test_a_track_found_less_sure_than_before_lets_the_other_starts_compete() -> None:
+    """Without the shift the track's fit of that frame is well supported (all 96 rays) but less sure than the track
+    was (0.79 against 0.85 x 0.96): the other starts must get their chance, and beat it (the coarse start: 0.96).
+    A well-supported track used to end the search there, and its 1.9 px short fit was reported."""
+    tracked: list[_Candidate] = []
+    result, truth_crop = _fit_saccade(msgspec.structs.replace(CFG, track_shift_majority=0.0), tracked)
+    assert tracked and tracked[0].score(1.0) >= 0.6 * CFG.rays
+    assert result.found and result.ellipse is not None
+    img, meta = _saccade_frame()
+    ox, oy = meta["crop_origin"]
+    e = result.ellipse
+    assert math.hypot(e.cx - ox - truth_crop.cx, e.cy - oy - truth_crop.cy) < 0.1

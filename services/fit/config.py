@@ -109,6 +109,12 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     within this fraction of the expected radius of it; if that fit stays within the gate below and its confidence
     is at least track_keep x the track's reference (see track_keep_memory_s), it is taken without trying the other
     starts (other edges would only make the fit jump between them)"""
+    track_shift_majority: float = 0.6
+    """the prediction is first moved onto its edges (``core.shifted_start``) when they lie beyond the geometric
+    fit's reach of it (its weights vanish two inlier thresholds off), the move brings in half as many again and
+    the moved start meets at least this share of them (0 = off): a saccade's first frames, 4-10 px from a still
+    eye's track, were fitted 2-3 px short (a closed-loop run: 9 frames, gaze errors up to 3.4 deg); a real surgical
+    view's instruments and swabs would pull a start onto 0.4-0.55 of them (it then followed a swab's edge)"""
     track_keep: float = 0.85
     """... otherwise it competes with the other starts, which must beat it by 1 / track_keep"""
     track_keep_memory_s: float = 0.5
@@ -264,7 +270,8 @@ class FitConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         non_negative = {"box_margin": self.box_margin,
                         "straight_ratio": self.straight_ratio, "straight_min_px": self.straight_min_px,
                         "blur_sigma_px": self.blur_sigma_px,
-                        "min_contrast": self.min_contrast, "inlier_threshold_frac": self.inlier_threshold_frac}
+                        "min_contrast": self.min_contrast, "inlier_threshold_frac": self.inlier_threshold_frac,
+                        "track_shift_majority": self.track_shift_majority}
         for name, value in non_negative.items():
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value}")

@@ -680,8 +680,8 @@ def _fit_with(prior: _Prior, mono: Image, patch: _Patch, box: BoxPx, radius: flo
         # the better-supported candidate that fills the box wins (a pupil, lid or instrument edge does not)
         if best is None or rank > best_rank:
             best, best_rank = cand, rank
-        if best.score(threshold) >= 0.6 * cfg.rays:
-            break
+        if not tracked and best.score(threshold) >= 0.6 * cfg.rays:
+            break  # (a track found less sure than before is not enough: the other starts must get their chance)
     if best is not None and best.support < least:
         rejected, best, reason = best, None, "too_few_inliers"
     if best is None:
@@ -826,6 +826,10 @@ def _refine(patch: _Patch, start: Ellipse, radius: float, threshold: float, prio
         if len(pts) < cfg.min_inliers:
             return None, "too_few_edges"
         if tracked:
+            if it == 0 and cfg.track_shift_majority > 0:
+                # an eye that moved faster than the track predicts (a saccade's first frames) leaves its edges
+                # beyond the geometric fit's reach (its weights vanish 2 thresholds off): the start shifts first
+                e = shifted_start(e, pts, half, threshold, cfg.track_shift_majority)
             # no eye prior: the track's fit took it in already, and refitting it again and again on fresh edges
             # would walk the fit towards it (a still image's track drifting)
             fitted = _lm_fit(e, pts, wts, threshold, replace(prior, eye=None), cfg)
@@ -854,6 +858,47 @@ def _refine(patch: _Patch, start: Ellipse, radius: float, threshold: float, prio
     if _interior_contrast(patch, e, pts[inl]) < cfg.interior_contrast:
         return cand, "bright_inside"
     return cand, ""
+
+
+def edge_shift(e: Ellipse, pts: FloatArray, reach_px: float, iterations: int = 6) -> FloatArray:
+    """The translation (px, x and y) that best moves ``e`` onto the edge points ``pts``: each point's signed
+    distance from ``e`` along ``e``'s normal there, fitted by Tukey-weighted least squares of scale ``reach_px``
+    (points farther off count for nothing: other edges in the search window)."""
+    d = _signed_distances(_params(e), pts)[0]
+    th = math.radians(e.angle_deg)
+    c, s = math.cos(th), math.sin(th)
+    dx, dy = pts[:, 0] - e.cx, pts[:, 1] - e.cy
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    gu, gv = u / (e.a * e.a), v / (e.b * e.b)  # the implicit function's gradient (ellipse frame): the outward normal
+    norm = np.maximum(np.hypot(gu, gv), 1e-12)
+    n = np.column_stack(((c * gu - s * gv) / norm, (s * gu + c * gv) / norm))
+    t = np.zeros(2)
+    for _ in range(iterations):
+        r = (d - n @ t) / reach_px
+        w = np.where(np.abs(r) < 1.0, (1.0 - r * r) ** 2, 0.0)
+        if np.count_nonzero(w) < 5:
+            return np.zeros(2)
+        H = (n * w[:, None]).T @ n
+        if np.linalg.cond(H) > 1e6:  # the edges' normals all alike (a short arc): no translation they pin down
+            return np.zeros(2)
+        t = np.linalg.solve(H, (n * w[:, None]).T @ d)
+    return t
+
+
+def shifted_start(e: Ellipse, pts: FloatArray, half: float, threshold: float, majority: float) -> Ellipse:
+    """``e`` moved by :func:`edge_shift` (reach: the search window ``half``) when that moves it by more than
+    ``threshold`` and brings half as many edge points again within the geometric fit's reach (``2 threshold``)
+    as ``e`` has, and at least the share ``majority`` of them: an eye that moved, its limbus clear (a closed loop's
+    saccade: all of them; a NIR eye camera's limbus half under the lids: 0.6-0.8). ``e`` itself otherwise: a still
+    or steadily followed eye, whose edges ``e`` already meets, is left as it was, and so is a start that the
+    move would put on some of the edges only (a real surgical view's instruments and swabs: 0.4-0.55 of them,
+    and the fit then followed a swab's edge)."""
+    t = edge_shift(e, pts, max(half, 2.0 * threshold))
+    if float(np.hypot(t[0], t[1])) <= threshold:
+        return e
+    moved = Ellipse(e.cx + float(t[0]), e.cy + float(t[1]), e.a, e.b, e.angle_deg)
+    near = [int(np.count_nonzero(np.abs(_signed_distances(_params(x), pts)[0]) < 2.0 * threshold)) for x in (e, moved)]
+    return moved if near[1] >= max(1.5 * near[0] + 5, majority * len(pts)) else e
 
 
 def _interior_contrast(patch: _Patch, e: Ellipse, edges: FloatArray) -> float:
