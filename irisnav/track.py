@@ -85,6 +85,23 @@ def frame_count(video: Path) -> int | None:
     return n or None
 
 
+def check_camera_fits(video: Path, camera: Path) -> None:
+    """BadInput unless the video has a frame and the calibration is for its image size: detect refuses every frame
+    of another size (a counted ``size_mismatch``), and the run would end without a single line."""
+    cal = load_calibration(str(camera))
+    source = open_source(f"video:{video}")
+    try:
+        first = source.read()
+    finally:
+        source.close()
+    if first is None:
+        raise BadInput(f"video {video}: no frame can be read from it")
+    h, w = first.shape[:2]
+    if (cal.width, cal.height) != (w, h):
+        raise BadInput(f"calibration file {camera} is for {cal.width}x{cal.height} images but video {video} is "
+                       f"{w}x{h}: every frame would be refused")
+
+
 def track_inproc(video: Path, camera: Path, iris_radius_mm: float | None, config: str | None,
                  model: str | None) -> Iterator[dict[str, Any]]:
     source = open_source(f"video:{video}")
@@ -178,6 +195,7 @@ def body(args: argparse.Namespace) -> int:
         raise BadInput(f"video file {args.video} does not exist")
     if args.record and args.mode != "pipeline":
         raise BadInput("--record needs --mode pipeline")
+    check_camera_fits(args.video, args.camera)
     total = frame_count(args.video)
     progress = Progress(total, f"track {args.video.name}")
     args.out.parent.mkdir(parents=True, exist_ok=True)

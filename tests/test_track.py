@@ -75,3 +75,20 @@ def test_track_bad_input_names_the_file(tmp_path: Path, clip) -> None:  # type: 
     r = subprocess.run([PY, "-m", "irisnav", "track", str(video), "--camera", str(bad), "--out",
                         str(tmp_path / "o.jsonl")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "bad.yaml" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_track_refuses_a_calibration_for_another_image_size(tmp_path: Path, clip) -> None:  # type: ignore[no-untyped-def]
+    """Every frame would be refused by detect (size_mismatch) and the run would end without a line: it is an error
+    naming the calibration file and both sizes, before any stage starts."""
+    video, camera, _ = clip
+    other = tmp_path / "other.yaml"
+    text = camera.read_text()
+    assert "image_width: 640" in text and "image_height: 360" in text
+    other.write_text(text.replace("image_height: 360", "image_height: 480"))
+    for mode in ("inproc", "pipeline"):
+        out = tmp_path / f"{mode}.jsonl"
+        r = subprocess.run([PY, "-m", "irisnav", "track", str(video), "--camera", str(other), "--out", str(out),
+                            "--mode", mode], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, r.stderr[-2000:]
+        assert "other.yaml is for 640x480 images" in r.stderr and "is 640x360" in r.stderr
+        assert "Traceback" not in r.stderr
