@@ -124,8 +124,6 @@ def track_inproc(video: Path, camera: Path, iris_radius_mm: float | None, config
 
 def track_pipeline(video: Path, camera: Path, iris_radius_mm: float | None, config: str | None,
                    model: str | None, record: str | None, workdir: Path) -> Iterator[dict[str, Any]]:
-    cal = load_calibration(str(camera))  # fail early, with the same message as inproc
-    del cal
     keys = Keys("track", "cam0")
     common = ["--config", config] if config else []
     pose_args = ["--iris-radius-mm", str(iris_radius_mm)] if iris_radius_mm else []

@@ -187,4 +187,3 @@ def _to_message(msg: Regions, r: FitResult, rays: int) -> IrisFit:
         reason=r.reason,
         support=fit_support(r, rays) if e is not None else 0.0,
     )
-
