@@ -23,6 +23,7 @@ from services.common.geometry import (
     ellipse_points,
     project_circle_conic,
 )
+from services.pose.config import PoseConfig
 from services.pose.core import (
     AmbiguityParams,
     AmbiguityState,
@@ -524,9 +525,90 @@ def test_ambiguity_history_expires() -> None:
     assert (ch.rule, ch.index) == ("continuity", truth_i) and state.eyeball is not None  # a steady sure frame
     # past timeout_s the tracks' history is gone, but the tracked eyeball centre outlives it (memory_s: a blink)
     ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 0.7, AmbiguityParams())
-    assert (ch.rule, ch.index) == ("none", truth_i) and ch.margin > 0.0
+    # it still picks; but a centre learnt from one still view is proven by nothing: the pick is a coin flip
+    assert (ch.rule, ch.index) == ("none", truth_i) and ch.margin == 0.0
     ch, _ = track_ambiguity(state, cands, None, cam.K, e.a, 6.1, AmbiguityParams())  # > memory_s too
     assert (ch.rule, ch.index, ch.margin) == ("none", 0, 0.0)
+
+
+def turning_eye(yaws: list[float], sclera: str, start_wrong_frames: int = 0,
+                sclera_frames: int | None = None) -> list[tuple[float, float, AmbiguityState]]:
+    """The eye (fixed eyeball centre, 100 mm away, 1080p) at the given yaws about y, one frame each at 30
+    frames/s. ``sclera``: "true" (the sclera centre on the true projected eyeball centre), "drape" (three quarters
+    of the way to the mirror solution's, as a drape over part of the rendered surgical eye put the detector's box),
+    or "none"; the first ``start_wrong_frames`` frames have it exactly on the mirror's, and after
+    ``sclera_frames`` frames there is none. Returns (gaze error deg, margin, state) per frame."""
+    cam = CAM_1080
+    eyeball = point_at_pixel(cam, cam.cx + 120.0, cam.cy - 60.0, 100.0 + DEPTH)
+    los = -eyeball / np.linalg.norm(eyeball)
+    params, state = AmbiguityParams(), None
+    out = []
+    for i, yaw in enumerate(yaws):
+        n = rotation_y(yaw) @ los
+        e = image_of(cam, eyeball + DEPTH * n, n)
+        cands = exact_pose(e, cam.K, R_IRIS)
+        truth_i, _ = best_match(cands, n)
+        px = [cam.project(k.center - DEPTH * k.normal)[0] for k in cands]
+        s: tuple[float, float] | None = None
+        if i < start_wrong_frames:
+            s = (float(px[1 - truth_i][0]), float(px[1 - truth_i][1]))
+        elif sclera != "none" and (sclera_frames is None or i < sclera_frames):
+            q = px[truth_i] if sclera == "true" else px[truth_i] + 0.75 * (px[1 - truth_i] - px[truth_i])
+            s = (float(q[0]), float(q[1]))
+        ch, state = track_ambiguity(state, cands, s, cam.K, e.a, i / 30.0, params)
+        out.append((angle_between_deg(ch.pose.normal, n), ch.margin, state))
+    return out
+
+
+@pytest.mark.parametrize("sclera", ["true", "drape"])
+def test_a_still_eye_is_no_surer_than_one_frame_of_its_sclera(sclera: str) -> None:
+    """A still eye under a still camera, 15 deg oblique, for 3 s: its sclera box says the same every frame, right
+    or wrong. When each frame's evidence was summed, the rendered surgical view (a drape puts the detector's box
+    past the midpoint, towards the mirror solution's eyeball centre) was tracked 28 deg off in all its 300 frames,
+    299 of them at confidence 0.8 or more: enough for the arm to take the eye. Now the pick still follows the box
+    (and the decision's log-odds still saturate), but how sure it is stays what one frame of the box says, its
+    persistent bias counted: right, a pick; the drape's, a coin flip (published untracked, below 0.5)."""
+    rows = turning_eye([15.0] * 90, sclera)
+    first = rows[0][1]
+    assert all(abs(m - first) < 1e-9 for _, m, _ in rows)
+    assert abs(rows[-1][2].log_odds) == AmbiguityParams().max_log_odds
+    if sclera == "true":
+        assert all(err < 1e-3 for err, _, _ in rows) and first > PoseConfig().min_ambiguity_margin
+    else:
+        assert all(err > 20.0 for err, _, _ in rows) and first < PoseConfig().min_ambiguity_margin
+
+
+def test_turning_proves_the_tracked_centre() -> None:
+    """The eye held at 25 deg, then turning to 10 deg: the true candidate's centre stays on the tracked one while
+    the mirror's moves off where it was learnt. That proof adds up (the pick becomes surer than the sclera alone
+    made it), and it carries the pick once the sclera is gone (a drape over the whole eye region)."""
+    yaws = [25.0] * 10 + [25.0 - 15.0 * k / 29 for k in range(30)] + [10.0] * 20
+    rows = turning_eye(yaws, "true")
+    assert all(err < 1e-3 for err, _, _ in rows)
+    proof = rows[-1][2].proof
+    assert proof is not None and proof.earned > 4.0
+    assert min(m for _, m, _ in rows[30:]) > rows[0][1] + 0.03  # 0.93 from one frame of the sclera
+    unseen = turning_eye(yaws + [10.0 - 5.0 * k / 14 for k in range(15)], "true", sclera_frames=40)
+    assert all(err < 1e-3 for err, _, _ in unseen) and min(m for _, m, _ in unseen[40:]) > 0.9
+    # the same without the turn: nothing proves the centre, and without the sclera the pick stays as sure as the
+    # sclera made it
+    still = turning_eye([25.0] * 40, "true", sclera_frames=20)
+    assert all(abs(m - still[0][1]) < 1e-9 for _, m, _ in still)
+
+
+def test_a_centre_learnt_from_a_wrong_box_is_disproven_by_turning() -> None:
+    """The first 10 frames' sclera sits on the mirror's eyeball centre: the tracks and the tracked centre lock onto
+    it. Then the eye turns with no sclera seen: the true centre stays where the other candidate was, so the proof
+    goes against the tracked centre. The wrong pick is never surer than one frame of the box made it, then a coin
+    flip, and once the proof outweighs any sclera box the pick turns to the true gaze, sure of it."""
+    yaws = [25.0] * 10 + [25.0 - 15.0 * k / 29 for k in range(30)]
+    rows = turning_eye(yaws, "none", start_wrong_frames=10)
+    assert all(err > 20.0 for err, _, _ in rows[:10])
+    wrong = [i for i, (err, _, _) in enumerate(rows) if err > 1.0]
+    assert max(rows[i][1] for i in wrong) <= rows[0][1] + 1e-9
+    assert any(rows[i][1] == 0.0 for i in wrong)  # a coin flip before it turns
+    assert max(wrong) < 25 and all(err < 1e-3 for err, _, _ in rows[max(wrong) + 1:])
+    assert rows[-1][1] > 0.9
 
 
 @pytest.mark.parametrize("frames", [24, 40])

@@ -248,9 +248,11 @@ def test_near_frontal_the_fused_gaze_beats_the_ellipse_normal_alone() -> None:
     fused = _run_facing(fused_node, 240, seed=3, noise_px=0.1)
     alone_node = _node(gaze_fusion=False)
     alone = _run_facing(alone_node, 240, seed=3, noise_px=0.1)
-    assert len(fused) == 200 and fused_node.counters["untracked.ambiguous"] == 0
+    # the oblique second (12 deg, the camera only rolling: nothing moves the eye in the base frame) is a coin flip
+    # whatever the sclera box says, frame after frame; head-on, every frame is tracked
+    assert len(fused) == 200 and fused_node.counters["untracked.ambiguous"] == 30
     # the ellipse alone cannot tell a few of its head-on candidates apart (14 deg apart, 3.4 deg sigma): lost
-    assert 0 < alone_node.counters["untracked.ambiguous"] < 40 and len(alone) >= 160
+    assert 30 < alone_node.counters["untracked.ambiguous"] < 70 and len(alone) >= 160
     assert fused_node.counters["gaze.fused"] >= 230 and fused_node.counters["gaze.disagree"] == 0
     assert fused_node.counters["world_changed"] == 0
     # 0.1 px on the axes of a 39 px iris: the ellipse alone is 6.5 deg off at p95 head-on, fused 0.6 deg
@@ -262,11 +264,19 @@ def test_near_frontal_the_fused_gaze_beats_the_ellipse_normal_alone() -> None:
 def test_the_eyeball_centre_is_tracked_in_the_base_while_the_camera_moves() -> None:
     node = _node()
     g = _gaze(15.0)
+    tracked = []
     for i in range(60):  # the camera moves 60 mm sideways and turns, seeing the iris 10-25 deg obliquely
         T = _camera_facing(g, 210.0, 10.0 + 0.25 * i) @ transform(np.eye(3), np.array([i * 1.0, 0.0, 0.0]))
         node.handle("arm/state", _arm_state(i, T), now_ns=0)
         pose = _eye(node, _fit(i, T, g))
-        assert pose.tracked and _error_deg(pose, T, g) < 1e-3
+        if pose.tracked:
+            assert _error_deg(pose, T, g) < 1e-3
+            tracked.append(i)
+        else:  # 10 deg obliquely one frame's sclera box is a coin flip, however often repeated ...
+            assert pose.untracked_reason == "ambiguous" and not tracked
+    # ... until the camera's motion has shown which candidate's eyeball centre stays put in the base
+    assert tracked and tracked[0] <= 15 and tracked == list(range(tracked[0], 60))
+    assert pose.confidence > 0.85
     state = node._ambiguity
     assert state is not None and state.eyeball is not None
     assert np.linalg.norm(state.eyeball.center - BALL) < 1e-3  # in the base frame: it stayed put
@@ -298,7 +308,7 @@ def test_a_sclera_box_on_the_wrong_side_near_frontal_does_not_flip_the_gaze() ->
 
 def test_a_bad_arm_state_is_rejected_and_counted_and_the_frame_still_gets_a_pose() -> None:
     node = _node()
-    T = _camera_facing(_gaze(10.0), 210.0, 10.0)
+    T = _camera_facing(_gaze(10.0), 210.0, 35.0)  # oblique enough for one frame's sclera to decide
     good = _arm_state(0, T)
     bad_q = good.camera.orientation.__class__(x=0.0, y=0.0, z=0.0, w=0.5)  # not a unit quaternion
     bad = ArmState(header=good.header, mode="tracking", tcp=good.tcp,

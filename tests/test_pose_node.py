@@ -98,13 +98,15 @@ def test_static_eye_is_exact_through_the_filter() -> None:
     node = PoseNode()
     node.handle("camera_info", calibration(), now_ns=0)
     n = gaze(-20.0, 25.0)
-    for seq in range(5):
-        pose = one_eye(node, fit_for(seq, EYEBALL, n))
+    poses = [one_eye(node, fit_for(seq, EYEBALL, n)) for seq in range(5)]
+    pose = poses[-1]
     assert pose.normal is not None and pose.center_mm is not None
     assert angle_between_deg(np.array(pose.normal), n) < 1e-5
     assert np.linalg.norm(np.array(pose.center_mm) - (EYEBALL + DEPTH * n)) < 1e-6
-    # the ambiguity log-odds reach 8 in five frames; an oblique view: the gaze is sharp (its factor > 0.99)
-    assert pose.confidence == pytest.approx(0.9, abs=1e-3)
+    # an oblique view: the gaze is sharp (its factor > 0.99); a still eye under a still camera proves nothing
+    # beyond what one frame's sclera says, however many frames repeat it: the fit's 0.9 times that pick's chance
+    assert all(p.confidence == pytest.approx(poses[0].confidence, abs=1e-3) for p in poses)
+    assert 0.85 < pose.confidence < 0.9
 
 
 def test_near_frontal_uses_continuity() -> None:
@@ -129,12 +131,11 @@ def test_repeated_camera_info_keeps_the_history_a_new_one_restarts_it() -> None:
     node = PoseNode()
     node.handle("camera_info", calibration(), now_ns=0)
     n = gaze(-20.0, 25.0)
-    for seq in range(4):
-        one_eye(node, fit_for(seq, EYEBALL, n))
+    first = [one_eye(node, fit_for(seq, EYEBALL, n)) for seq in range(4)][0]
     node.handle("camera_info", calibration(), now_ns=0)
     pose = one_eye(node, fit_for(4, EYEBALL, n))
     assert node.counters["filter_reset"] == 1  # only the first frame started it
-    assert pose.ambiguity == "sclera" and pose.confidence == pytest.approx(0.9, abs=1e-3)
+    assert pose.ambiguity == "sclera" and pose.confidence == pytest.approx(first.confidence, abs=1e-3)
     fx_changed = (1500.0, 0.0, 959.5, 0.0, 1500.0, 539.5, 0.0, 0.0, 1.0)
     node.handle("camera_info", calibration(K=fx_changed), now_ns=0)
     one_eye(node, fit_for(5, EYEBALL, n))
@@ -290,7 +291,7 @@ def test_jump_lowers_confidence_and_resets_the_filter() -> None:
     n = gaze(10.0, 20.0)
     for seq in range(3):
         steady = one_eye(node, fit_for(seq, EYEBALL, n))
-    assert steady.confidence > 0.8
+    assert steady.confidence > 0.75
     # a 12 mm jump: its confidence falls below min_confidence, so the frame is lost rather than followed
     jumped = one_eye(node, fit_for(3, EYEBALL + np.array([12.0, 0.0, 0.0]), n))
     assert not jumped.tracked and jumped.iris is not None and node.counters["untracked.low_confidence"] == 1
@@ -304,7 +305,7 @@ def test_jump_lowers_confidence_and_resets_the_filter() -> None:
     assert lost and all(p.untracked_reason == "gaze_disagree" and p.iris is not None for p in lost)
     assert len(lost) <= 8 and all(p.tracked for p in after[len(lost):])  # a quarter of a second, then followed
     assert node.counters["untracked.gaze_disagree"] == len(lost)
-    assert after[-1].confidence > 0.8 and after[-1].center_mm is not None
+    assert after[-1].confidence > 0.75 and after[-1].center_mm is not None
     assert np.linalg.norm(np.array(after[-1].center_mm) - (moved + DEPTH * n)) < 1e-6
 
 
@@ -366,7 +367,10 @@ def test_a_tracked_centre_that_is_off_within_the_gate_is_found_out_and_forgotten
         for _ in range(180):
             pose = one_eye(node, fit_for(seq, moved, gaze(1.0, 0.5)))
             seq += 1
-            assert pose.tracked and pose.normal is not None
+            if not pose.tracked:  # the frame the head moved in: its pick is a coin flip for a moment
+                assert pose.untracked_reason == "ambiguous" and node.counters["untracked.ambiguous"] <= 2
+                continue
+            assert pose.normal is not None
             errors.append(angle_between_deg(np.array(pose.normal), gaze(1.0, 0.5)))
         return errors, node
 

@@ -25,6 +25,9 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
       the two solution tracks (see ``core.track_ambiguity``): the sclera centre's uncertainty as a fraction of
       the ellipse's semi-major axis, the most log-odds one frame's sclera can add, and the log-odds kept per
       frame with new evidence.
+    - ``sclera_bias_frac``: how far a sclera box's centre may be off for as long as the view holds (a fraction
+      of the semi-major axis; lids, a drape, the detector's own bias): it bounds how sure the box alone makes the
+      pick (see ``core.AmbiguityParams``), never how the pick is made.
     - ``filter_*``: One-Euro smoothing of centre and normal (see ``core.FilterParams``); lag is at
       most ``1 / (2 pi filter_min_cutoff_hz)`` s (31.8 ms for 5 Hz: under one frame at 30 Hz).
     - ``consistency_mm`` / ``consistency_deg``: the frame-to-frame change (raw measurement against the
@@ -105,6 +108,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     min_separation_px: float = 4.0
     continuity_timeout_s: float = 0.5
     sclera_sigma_frac: float = 0.25
+    sclera_bias_frac: float = 0.5
     ambiguity_evidence_clip: float = 2.0
     ambiguity_memory: float = 0.9
     filter_enabled: bool = True
@@ -159,7 +163,7 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         check_numbers(self, ("min_separation_px", "filter_beta_center", "filter_beta_normal", "max_outside_px",
                              "eyeball_update_apart_mm", "eyeball_update_step_mm", "eyeball_process_mm2_s",
                              "gaze_gate_floor_deg", "ellipse_support_power", "support_memory_s",
-                             "eyeball_update_settle_s"),
+                             "eyeball_update_settle_s", "sclera_bias_frac"),
                       lambda v: v >= 0, "{name}: {value!r} must be >= 0")
         check_number("eyeball_radius_mm", self.eyeball_radius_mm, lambda v: v > self.iris_radius_mm,
                      f"{{name}}: {{value!r}} must exceed iris_radius_mm={self.iris_radius_mm}")
@@ -179,7 +183,8 @@ class PoseConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         return AmbiguityParams(
             eyeball_radius_mm=self.eyeball_radius_mm, iris_radius_mm=self.iris_radius_mm,
             frontal_deg=self.frontal_deg, min_separation_px=self.min_separation_px,
-            sclera_sigma_frac=self.sclera_sigma_frac, evidence_clip=self.ambiguity_evidence_clip,
+            sclera_sigma_frac=self.sclera_sigma_frac, sclera_bias_frac=self.sclera_bias_frac,
+            evidence_clip=self.ambiguity_evidence_clip,
             memory=self.ambiguity_memory, timeout_s=self.continuity_timeout_s,
             eyeball_update_apart_mm=self.eyeball_update_apart_mm,
             eyeball_update_step_mm=self.eyeball_update_step_mm, ball=self.eyeball_params(),

@@ -612,15 +612,34 @@ class AmbiguityParams:
     mis-fit, a wrong track that moves while the eye turns teach it nothing; nor does a frame given with ``learn``
     false: a lid still moving over the limbus, see :func:`limbus_settled`) gains up to this much log-odds
     per frame (``eyeball_sigma_mm`` the spread of a candidate's centre about the tracked one). It decides near
-    frontal views, where a sclera box
-    off by a few pixels points to the wrong candidate, and is clipped below ``evidence_clip`` so that a
-    consistent sclera centre still corrects a wrong start. ``ball``: the tracked centre's noise model."""
+    frontal views, where a sclera box off by a few pixels points to the wrong candidate, and is clipped below
+    ``evidence_clip`` so that a consistent sclera centre still corrects a wrong start.
+
+    **How sure the pick is** (``Choice.margin``, what the confidence and the coin-flip test use) is counted apart
+    from the log-odds that make it, because the cues persist: a sclera box's error (a drape over part of the eye,
+    the lids, the detector's own bias) is the same in every frame while the eye and the camera hold still, and a
+    tracked centre learnt from such picks repeats them. Summed, a thousand frames of one biased box would make a
+    wrong pick certain. So the certainty is the sclera's evidence with its sigma grown by the box's own persistent
+    bias (``sclera_bias_frac`` of the semi-major axis: the real detector's boxes are 0.2-0.25 of it off the
+    annotated eye region, and a drape over the rendered surgical eye put one 0.56 off, towards the mirror
+    solution's eyeball centre), clipped to ``certainty_clip`` and averaged over the recent frames (weights
+    ``memory``), never summed; plus the tracked centre's evidence (averaged alike) only as far as it has been
+    **proven**: when the centre was learnt, the other candidate's centre was seen too; if the learnt one is the
+    true eyeball centre, later views (the eye turned, the camera moved) keep showing a candidate there, and the
+    other place empties; if it was the mirror's, the true centre stays where the other candidate was. The proof is
+    ``(min_i |c_i - o|^2 - min_i |c_i - b|^2) / (2 s^2)`` (``c_i`` the candidates' centres, ``b`` the tracked
+    centre, ``o`` the other one, ``s`` from ``proof_sigma_mm``, the centre's variance and the normals' error),
+    averaged like the cues, less ``proof_deadzone``; the most it has reached, up to ``certainty_clip``, bounds the
+    centre's say; gone below ``-proof_deadzone`` it is evidence for the candidate nearest the other place. A still
+    eye under a still camera proves nothing, and its pick stays only as sure as one frame of the sclera says.
+    ``ball``: the tracked centre's noise model."""
 
     eyeball_radius_mm: float = EYEBALL_RADIUS_MM
     iris_radius_mm: float = IRIS_RADIUS_MM
     frontal_deg: float = 5.0
     min_separation_px: float = 4.0
     sclera_sigma_frac: float = 0.25
+    sclera_bias_frac: float = 0.5
     evidence_clip: float = 2.0
     memory: float = 0.9
     max_log_odds: float = 12.0
@@ -630,12 +649,50 @@ class AmbiguityParams:
     eyeball_update_log_odds: float = 2.0
     eyeball_update_apart_mm: float = 2.0
     eyeball_update_step_mm: float = 1.0
+    proof_sigma_mm: float = 0.25
+    proof_deadzone: float = 1.0
+    certainty_clip: float = 8.0
     ball: EyeballParams = field(default_factory=lambda: EyeballParams())
 
     @property
     def depth_mm(self) -> float:
         """How far the eyeball centre lies behind the iris centre."""
         return math.sqrt(self.eyeball_radius_mm**2 - self.iris_radius_mm**2)
+
+
+@dataclass(frozen=True)
+class Averaged:
+    """A persistent cue's running mean (log-odds for the first track, ``eyeballs[0]``, unless said otherwise) and the
+    weight of the frames in it."""
+
+    mean: float = 0.0
+    weight: float = 0.0
+
+    def flipped(self, flip: bool, trust: float) -> Averaged:
+        """As seen with the tracks swapped (``flip``), faded by ``trust`` (how clearly the frame's candidates continue
+        the tracks: unclear, which track it spoke for is unknown)."""
+        return Averaged(trust * (-self.mean if flip else self.mean), trust * self.weight)
+
+    def add(self, value: float, memory: float) -> Averaged:
+        w = memory * self.weight
+        return Averaged((w * self.mean + value) / (w + 1.0), w + 1.0)
+
+
+@dataclass(frozen=True)
+class Proof:
+    """What shows the tracked eyeball centre is the true one (see :class:`AmbiguityParams`): the other candidate's
+    centre when it was learnt (world frame), the test's running mean, and the most that mean has reached (less
+    the dead zone, at least 0)."""
+
+    other: FloatArray
+    test: Averaged = Averaged()
+    earned: float = 0.0
+
+    def step(self, eyeballs: Sequence[FloatArray], ball: Eyeball, sigma2_mm2: float, p: AmbiguityParams) -> Proof:
+        near_ball = min(float(np.sum((e - ball.center) ** 2)) for e in eyeballs)
+        near_other = min(float(np.sum((e - self.other) ** 2)) for e in eyeballs)
+        test = self.test.add((near_other - near_ball) / (2.0 * (sigma2_mm2 + ball.var)), p.memory)
+        return Proof(self.other, test, max(self.earned, min(p.certainty_clip, test.mean - p.proof_deadzone)))
 
 
 @dataclass(frozen=True)
@@ -652,6 +709,14 @@ class AmbiguityState:
     mirror solution's keeps moving while the true one's stays put"""
     eyeball: Eyeball | None
     """the tracked eyeball centre (world frame); None until a choice is sure"""
+    sclera: Averaged = Averaged()
+    """the sclera centre's evidence, averaged"""
+    still: Averaged = Averaged()
+    """the tracked eyeball centre's evidence as far as it is proven, averaged"""
+    proof: Proof | None = None
+    """how far the tracked eyeball centre is proven (with it)"""
+    certainty: float = 0.0
+    """how sure the pick is, for the first track (log-odds; see :class:`AmbiguityParams`)"""
 
 
 def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera_center_px: tuple[float, float] | None,
@@ -676,8 +741,9 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
 
     ``Choice.rule`` is "sclera" when this frame's sclera agrees with the decision and outweighs the eyeball
     centre's evidence, "continuity" when the track's history carries it, "none" when nothing decides
-    (candidate 0; with history but no evidence yet, the track taken before); ``margin = tanh(|log-odds| / 2)``
-    (the posterior's 2p - 1).
+    (candidate 0; with history but no evidence yet, the track taken before); ``margin = tanh(c / 2)`` (the
+    posterior's 2p - 1) with ``c`` the certainty for the pick (:class:`AmbiguityParams`; 0 where it does not back
+    the pick).
     """
     T = np.eye(4) if T_world_cam is None else T_world_cam
     cam_eyeballs = tuple(implied_eyeball_center(c.center, c.normal, p.eyeball_radius_mm, p.iris_radius_mm)
@@ -685,6 +751,7 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     eyeballs = tuple(to_world(T, e) for e in cam_eyeballs)
     separation = angle_between_deg(candidates[0].normal, candidates[1].normal)
     prior, followed = 0.0, None  # followed: the candidate on the track taken last time
+    sclera_avg, still_avg, proof = Averaged(), Averaged(), None
     predicted: tuple[FloatArray, FloatArray] | None = None  # where each candidate's track expected its centre
     ball: Eyeball | None = None
     rates = (np.zeros(3), np.zeros(3))
@@ -701,6 +768,8 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         # which fades with how clearly this frame's matching is decided
         trust = min(1.0, abs(same - swap) / (2.0 * p.eyeball_sigma_mm))
         prior = trust * (state.log_odds if order[0] == 0 else -state.log_odds)
+        sclera_avg = state.sclera.flipped(order[0] != 0, trust)
+        still_avg = state.still.flipped(order[0] != 0, trust)
         followed = order.index(state.chosen)
         if dt > 1e-4:
             r0, r1 = (0.5 * state.rates[k] + 0.5 * (e - state.eyeballs[k]) / dt
@@ -710,11 +779,19 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
             rates = (state.rates[order[0]], state.rates[order[1]])
     if state is not None and state.eyeball is not None and abs(t_s - state.eyeball.t_s) <= p.ball.memory_s:
         ball = state.eyeball.at(t_s, p.ball)  # it outlives the tracks' history: the eyeball stays put
+        proof = state.proof
+    axis = p.ball.axis_sigma_px if axis_px is None else axis_px
+    # a candidate's centre is known to its normal's error times the eyeball depth: the less sure of the two counts
+    centre_var = max(p.depth_mm * normal_sigma(c.normal, c.center, a_px, axis) for c in candidates) ** 2
     still = 0.0  # evidence from the eyeball centre staying where it was
     if ball is not None:
+        if proof is not None and learn:
+            proof = proof.step(eyeballs, ball, p.proof_sigma_mm**2 + centre_var, p)
         e0, e1 = (float(np.sum((e - ball.center) ** 2)) for e in eyeballs)
-        still = float(np.clip((e1 - e0) / (2.0 * (p.eyeball_sigma_mm**2 + ball.var)), -p.eyeball_evidence_clip,
-                              p.eyeball_evidence_clip))
+        raw = (e1 - e0) / (2.0 * (p.eyeball_sigma_mm**2 + ball.var))
+        still = float(np.clip(raw, -p.eyeball_evidence_clip, p.eyeball_evidence_clip))
+        bound = 0.0 if proof is None else proof.earned
+        still_avg = still_avg.add(float(np.clip(raw, -bound, bound)), p.memory)
     evidence = 0.0
     seen = _sclera_distances(cam_eyeballs, separation, sclera_center_px, K, p.frontal_deg, p.min_separation_px)
     if seen is not None:
@@ -723,10 +800,22 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         # a sclera box's error persists from frame to frame, so it must not add up where it is as large as the
         # candidates' separation: weight by how well the separation clears two sigmas
         weight = min(1.0, (spread / (2.0 * sigma)) ** 2)
-        evidence = float(np.clip(weight * (d1 * d1 - d0 * d0) / (2.0 * sigma * sigma), -p.evidence_clip,
-                                 p.evidence_clip))
+        llr = weight * (d1 * d1 - d0 * d0) / 2.0
+        evidence = float(np.clip(llr / (sigma * sigma), -p.evidence_clip, p.evidence_clip))
+        # how sure it makes the pick: its error with the box's own bias in (which no number of frames averages out)
+        biased = sigma * sigma + (p.sclera_bias_frac * a_px) ** 2
+        sclera_avg = sclera_avg.add(float(np.clip(llr / biased, -p.certainty_clip, p.certainty_clip)), p.memory)
     new = evidence + still
     log_odds = float(np.clip((p.memory * prior if new else prior) + new, -p.max_log_odds, p.max_log_odds))
+    against = 0.0  # the proof gone the other way: the true centre is where the other candidate was
+    if ball is not None and proof is not None and proof.test.mean < -p.proof_deadzone:
+        d0, d1 = (float(np.sum((e - proof.other) ** 2)) for e in eyeballs)
+        against = min(p.certainty_clip, -proof.test.mean - p.proof_deadzone) * (1.0 if d0 <= d1 else -1.0)
+    certainty = float(np.clip(sclera_avg.mean + still_avg.mean + against, -p.max_log_odds, p.max_log_odds))
+    if certainty * log_odds < 0.0 and abs(certainty) > p.evidence_clip:
+        # surer than any sclera box, and against the pick: the pick was the mirror's, and what the sclera said is
+        # disproven with it
+        log_odds, sclera_avg = certainty, Averaged()
     undecided = followed if followed is not None else 0
     index = undecided if log_odds == 0.0 else (0 if log_odds > 0.0 else 1)
     if evidence and (evidence > 0) == (index == 0) and abs(evidence) >= abs(still):
@@ -735,12 +824,21 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         rule = "continuity"
     else:
         rule = "none"
-    choice = Choice(candidates[index], index, rule, math.tanh(abs(log_odds) / 2.0), separation)
-    axis = p.ball.axis_sigma_px if axis_px is None else axis_px
+    sure = certainty if index == 0 else -certainty  # a pick the certainty does not back is a coin flip
+    choice = Choice(candidates[index], index, rule, math.tanh(max(0.0, sure) / 2.0), separation)
     step = None if predicted is None else float(np.linalg.norm(eyeballs[index] - predicted[index]))
     sample = _eyeball_sample(candidates, eyeballs, index, log_odds, a_px, axis, t_s, p, step) if learn else None
-    ball = update_eyeball(ball, sample, t_s, p.ball)
-    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, rates, ball)
+    updated = update_eyeball(ball, sample, t_s, p.ball)
+    if updated is not None and (ball is None or not _agrees(ball, updated, p.ball)):
+        # a new tracked centre (or one started anew): the other candidate's centre is where the true one would be
+        # if this one is the mirror's; proven only as far as the old one's proof showed the true centre here
+        inherited = 0.0
+        if proof is not None and float(np.linalg.norm(updated.center - proof.other)) <= p.eyeball_update_apart_mm:
+            inherited = float(np.clip(-proof.test.mean - p.proof_deadzone, 0.0, p.certainty_clip))
+        proof = Proof(eyeballs[1 - index], earned=inherited)
+        still_avg = Averaged()
+    return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, rates, updated, sclera_avg,
+                                  still_avg, proof, certainty)
 
 
 def _eyeball_sample(candidates: Candidates, eyeballs: Sequence[FloatArray], index: int, log_odds: float, a_px: float,
