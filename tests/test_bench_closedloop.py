@@ -331,7 +331,10 @@ def test_a_short_run_writes_every_figure(tmp_path: Path, capsys: pytest.CaptureF
     assert s["acquired_s"] is not None and 0.0 <= s["acquired_s"] < s["seconds"]
     flat = cl.flat_figures(s)
     assert all(v is not None for v in flat.values()), flat
-    assert s["tracking"]["frames"] >= 0.9 * s["frames"] and s["tracking"]["tracked"] >= 0.8 * s["frames"], (
+    # before the arm takes the eye its pick is unproven (the eye still, the camera 8 deg off): those frames are a
+    # coin flip, published untracked; after it, nearly every one is tracked
+    after = s["frames"] * (1.0 - s["acquired_s"] / s["seconds"])
+    assert s["tracking"]["frames"] >= 0.9 * s["frames"] and s["tracking"]["tracked"] >= 0.8 * after, (
         s["tracking"], s.get("skipped"), printed)
     assert s["gaze_deg"]["n"] == s["tracking"]["tracked"] and s["gaze_deg"]["max"] < 20.0
     settled = s["aim_settled"]

@@ -10,6 +10,7 @@ import numpy as np
 
 from irisnav.bench.arm import closed_loop_processes, measure_steps, run_closed_loop, run_stats
 from schemas import ArmState
+from services.arm.config import ArmConfig
 from services.sim.scenes import EyeSteps, get_arm_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,7 +28,17 @@ def test_the_arm_follows_the_eye_through_two_steps_and_settles_facing_it(tmp_pat
     rec = run_closed_loop(SCENARIO, closed_loop_processes(SCENARIO), tmp_path)
     stats = run_stats(rec, sc.scene.frames)
     assert stats["truth_frames"] >= 0.95 * sc.scene.frames, stats
-    assert stats["tracked"] >= 0.9 * stats["eye_poses"], stats
+    # the camera starts 8 deg off the still eye: nothing tells the two gaze solutions apart beyond the sclera box,
+    # so until the eye's first step proves the pick the poses are a coin flip (published untracked, ambiguous) or
+    # too unsure for the arm to take the eye; from then on nearly every pose is tracked
+    with rec.lock:
+        eyes = [rec.eyes[k] for k in sorted(rec.eyes)]
+    proven = next(i for i in range(len(eyes)) if all(e.tracked for e in eyes[i:i + 15]))
+    assert proven < 0.5 * len(eyes), proven
+    unproven = eyes[:proven]
+    assert all(e.untracked_reason in ("ambiguous", "not_found") for e in unproven if not e.tracked), unproven
+    assert all(e.confidence < ArmConfig().acquire_min_confidence for e in unproven), unproven
+    assert sum(e.tracked for e in eyes[proven:]) >= 0.9 * len(eyes[proven:]), stats
 
     results = measure_steps(sc.motion, rec.truth, sc.scene.fps)
     assert [r.eye_deg for r in results] == [10.0, -10.0]
