@@ -312,7 +312,8 @@ def test_jump_lowers_confidence_and_resets_the_filter() -> None:
 def test_config_validation_names_the_field() -> None:
     for bad, field in (({"iris_radius_mm": -1.0}, "iris_radius_mm"), ({"eyeball_radius_mm": 5.0}, "eyeball_radius_mm"),
                        ({"method": "magic"}, "method"), ({"frontal_deg": float("nan")}, "frontal_deg"),
-                       ({"max_tilt_deg": 95.0}, "max_tilt_deg"), ({"filter_beta_center": -0.1}, "filter_beta_center")):
+                       ({"max_tilt_deg": 95.0}, "max_tilt_deg"), ({"filter_beta_center": -0.1}, "filter_beta_center"),
+                       ({"sclera_bias_frac": -0.5}, "sclera_bias_frac")):
         with pytest.raises(ValueError, match=field):
             PoseConfig(**bad).validate()  # type: ignore[arg-type]
         with pytest.raises(ValueError, match=field):
