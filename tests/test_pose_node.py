@@ -341,13 +341,20 @@ def test_a_tracked_centre_that_keeps_disagreeing_at_frontal_views_is_forgotten()
     for _ in range(60):
         poses.append(one_eye(node, fit_for(seq, moved, gaze(1.0, 0.5))))
         seq += 1
-    lost = next(i for i, p in enumerate(poses) if p.tracked)
+    lost = next(i for i, p in enumerate(poses) if p.untracked_reason != "gaze_disagree")
     period_s = FRAME_NS * 1e-9
-    assert all(p.untracked_reason == "gaze_disagree" for p in poses[:lost])
     assert PoseConfig().disagree_forget_s <= lost * period_s <= PoseConfig().disagree_forget_s + 2 * period_s
-    assert all(p.tracked for p in poses[lost:]) and node.counters["gaze.centre_forgotten"] == 1
-    last = poses[-1]
-    assert last.normal is not None and angle_between_deg(np.array(last.normal), gaze(1.0, 0.5)) < 3.0
+    assert node.counters["gaze.centre_forgotten"] == 1
+    # the centre forgotten, nothing tells the two gazes apart in this still view (the sclera box alone is a coin
+    # flip here): the iris is reported, the gaze in doubt, never a wrong one ...
+    for p in poses[lost:]:
+        assert p.untracked_reason == "ambiguous" and p.iris is not None if not p.tracked else \
+            angle_between_deg(np.array(p.normal), gaze(1.0, 0.5)) < 3.0
+    # ... until the eye turns and shows where its centre now is (not lost for good)
+    turned = [one_eye(node, fit_for(seq + k, moved, gaze(1.0 + 0.5 * k, 0.5))) for k in range(40)]
+    for k, p in enumerate(turned):
+        assert not p.tracked or angle_between_deg(np.array(p.normal), gaze(1.0 + 0.5 * k, 0.5)) < 3.0
+    assert all(p.tracked for p in turned[-10:])
 
 
 def test_a_tracked_centre_that_is_off_within_the_gate_is_found_out_and_forgotten() -> None:
@@ -368,8 +375,9 @@ def test_a_tracked_centre_that_is_off_within_the_gate_is_found_out_and_forgotten
         for _ in range(180):
             pose = one_eye(node, fit_for(seq, moved, gaze(1.0, 0.5)))
             seq += 1
-            if not pose.tracked:  # the frame the head moved in: its pick is a coin flip for a moment
-                assert pose.untracked_reason == "ambiguous" and node.counters["untracked.ambiguous"] <= 2
+            if not pose.tracked:  # a coin flip between the two gazes (the iris still reported)
+                assert pose.untracked_reason == "ambiguous" and pose.iris is not None
+                errors.append(None)
                 continue
             assert pose.normal is not None
             errors.append(angle_between_deg(np.array(pose.normal), gaze(1.0, 0.5)))
@@ -377,7 +385,9 @@ def test_a_tracked_centre_that_is_off_within_the_gate_is_found_out_and_forgotten
 
     errors, node = run(PoseConfig())
     assert node.counters["gaze.centre_biased"] == 1 and node.counters["gaze.centre_forgotten"] == 1
-    assert max(errors[:10]) > 5.0  # the fusion followed the centre at first
-    assert max(errors[150:]) < 0.5  # within 5 s it is found out
+    assert max(e for e in errors[:10] if e is not None) > 5.0  # the fusion followed the centre at first
+    # within 5 s it is found out: no longer reported; with the centre gone, nothing proves which of the two gazes
+    # this still, slightly oblique view shows, so the gaze is in doubt rather than wrong
+    assert all(e is None or e < 0.5 for e in errors[150:])
     kept, _ = run(PoseConfig(centre_bias_sigmas=1e9))  # the check off: the bias stays
-    assert min(kept[150:]) > 5.0
+    assert all(e is not None and e > 5.0 for e in kept[150:])

@@ -792,6 +792,8 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         still = float(np.clip(raw, -p.eyeball_evidence_clip, p.eyeball_evidence_clip))
         bound = 0.0 if proof is None else proof.earned
         still_avg = still_avg.add(float(np.clip(raw, -bound, bound)), p.memory)
+    else:
+        still_avg = Averaged()  # no tracked centre (forgotten, or none yet): it has no say
     evidence = 0.0
     seen = _sclera_distances(cam_eyeballs, separation, sclera_center_px, K, p.frontal_deg, p.min_separation_px)
     if seen is not None:
