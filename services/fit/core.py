@@ -897,7 +897,8 @@ def shifted_start(e: Ellipse, pts: FloatArray, half: float, threshold: float, ma
     if float(np.hypot(t[0], t[1])) <= threshold:
         return e
     moved = Ellipse(e.cx + float(t[0]), e.cy + float(t[1]), e.a, e.b, e.angle_deg)
-    near = [int(np.count_nonzero(np.abs(_signed_distances(_params(x), pts)[0]) < 2.0 * threshold)) for x in (e, moved)]
+    near = np.count_nonzero(np.abs(_signed_distances(np.vstack([_params(e), _params(moved)]), pts)) < 2.0 * threshold,
+                            axis=1)
     return moved if near[1] >= max(1.5 * near[0] + 5, majority * len(pts)) else e
 
 

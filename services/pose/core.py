@@ -688,10 +688,12 @@ class Proof:
     test: Averaged = Averaged()
     earned: float = 0.0
 
-    def step(self, eyeballs: Sequence[FloatArray], ball: Eyeball, sigma2_mm2: float, p: AmbiguityParams) -> Proof:
-        near_ball = min(float(np.sum((e - ball.center) ** 2)) for e in eyeballs)
+    def step(self, eyeballs: Sequence[FloatArray], near_ball_mm2: float, sigma2_mm2: float,
+             p: AmbiguityParams) -> Proof:
+        """One frame's test: ``near_ball_mm2`` the squared distance from the tracked centre to the nearer candidate
+        centre, ``sigma2_mm2`` the test's variance."""
         near_other = min(float(np.sum((e - self.other) ** 2)) for e in eyeballs)
-        test = self.test.add((near_other - near_ball) / (2.0 * (sigma2_mm2 + ball.var)), p.memory)
+        test = self.test.add((near_other - near_ball_mm2) / (2.0 * sigma2_mm2), p.memory)
         return Proof(self.other, test, max(self.earned, min(p.certainty_clip, test.mean - p.proof_deadzone)))
 
 
@@ -715,8 +717,6 @@ class AmbiguityState:
     """the tracked eyeball centre's evidence as far as it is proven, averaged"""
     proof: Proof | None = None
     """how far the tracked eyeball centre is proven (with it)"""
-    certainty: float = 0.0
-    """how sure the pick is, for the first track (log-odds; see :class:`AmbiguityParams`)"""
 
 
 def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera_center_px: tuple[float, float] | None,
@@ -785,9 +785,9 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
     centre_var = max(p.depth_mm * normal_sigma(c.normal, c.center, a_px, axis) for c in candidates) ** 2
     still = 0.0  # evidence from the eyeball centre staying where it was
     if ball is not None:
-        if proof is not None and learn:
-            proof = proof.step(eyeballs, ball, p.proof_sigma_mm**2 + centre_var, p)
         e0, e1 = (float(np.sum((e - ball.center) ** 2)) for e in eyeballs)
+        if proof is not None and learn:
+            proof = proof.step(eyeballs, min(e0, e1), p.proof_sigma_mm**2 + centre_var + ball.var, p)
         raw = (e1 - e0) / (2.0 * (p.eyeball_sigma_mm**2 + ball.var))
         still = float(np.clip(raw, -p.eyeball_evidence_clip, p.eyeball_evidence_clip))
         bound = 0.0 if proof is None else proof.earned
@@ -840,7 +840,7 @@ def track_ambiguity(state: AmbiguityState | None, candidates: Candidates, sclera
         proof = Proof(eyeballs[1 - index], earned=inherited)
         still_avg = Averaged()
     return choice, AmbiguityState(t_s, (eyeballs[0], eyeballs[1]), log_odds, index, rates, updated, sclera_avg,
-                                  still_avg, proof, certainty)
+                                  still_avg, proof)
 
 
 def _eyeball_sample(candidates: Candidates, eyeballs: Sequence[FloatArray], index: int, log_odds: float, a_px: float,
